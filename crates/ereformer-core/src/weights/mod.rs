@@ -1,0 +1,72 @@
+//! Checkpoint loading (spec `shared/specs/architecture.md` §12–§14).
+//!
+//! A [`Checkpoint`] is the flat table of named tensors a network is built from, plus the
+//! hyper-parameters found beside them. It reads the reference trainer's `*.pth.tar` files
+//! (torch zip pickle, `state_dict` nested in the dict, keys prefixed `transformerrecurrent.`)
+//! through `burn-store`'s PyTorch reader, and safetensors files with the same keys through the
+//! `safetensors` crate. [`WeightLoader`] hands tensors out by key, checks every shape and
+//! reports what was missing or left over, so a wrong file is an error naming the key and both
+//! shapes instead of a panic deep in a matmul.
+
+mod checkpoint;
+mod convert;
+mod loader;
+
+pub use checkpoint::{Checkpoint, CheckpointFormat, RawTensor, TensorValues, REFERENCE_PREFIX};
+pub use convert::{save_safetensors, StorageDtype};
+pub use loader::WeightLoader;
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong between a file on disk and a built network.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path} is not a checkpoint (neither a PyTorch zip pickle nor safetensors): {reason}")]
+    NotACheckpoint { path: PathBuf, reason: String },
+    #[error("{path}: {reason}")]
+    Malformed { path: PathBuf, reason: String },
+    #[error("{path}: tensor `{key}` has unsupported dtype {dtype}")]
+    UnsupportedDtype {
+        path: PathBuf,
+        key: String,
+        dtype: String,
+    },
+    #[error("{path}: missing tensor `{key}` (expected shape {expected:?})")]
+    MissingKey {
+        path: PathBuf,
+        key: String,
+        expected: Vec<usize>,
+    },
+    #[error("{path}: tensor `{key}` has shape {found:?}, the model expects {expected:?}")]
+    ShapeMismatch {
+        path: PathBuf,
+        key: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    #[error("{path}: tensor `{key}` holds {found}, expected {expected}")]
+    BadValue {
+        path: PathBuf,
+        key: String,
+        expected: String,
+        found: String,
+    },
+    #[error("{path}: {count} unexpected tensor(s) the model does not use: {}", keys.join(", "))]
+    UnexpectedKeys {
+        path: PathBuf,
+        count: usize,
+        keys: Vec<String>,
+    },
+    #[error("{path}: invalid model configuration: {reason}")]
+    Config { path: PathBuf, reason: String },
+    #[error("cannot write {path}: {reason}")]
+    Write { path: PathBuf, reason: String },
+}
+
+pub type Result<T> = std::result::Result<T, WeightsError>;

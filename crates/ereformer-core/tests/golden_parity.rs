@@ -1,0 +1,72 @@
+//! Parity with the reference PyTorch implementation: every intermediate and the output of the
+//! tiny golden model, at both golden sizes, loaded from both checkpoint formats
+//! (`shared/golden/README.md`, *Tolerances*).
+
+mod common;
+
+use std::collections::BTreeSet;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use common::{golden, max_abs, max_abs_diff, read_safetensors, GoldenTensor};
+use ereformer_core::engine::{Engine, LoadOptions};
+use ereformer_core::model::Trace;
+
+fn device() -> Device {
+    Device::flex()
+}
+
+fn input_tensor(t: &GoldenTensor) -> Tensor<4> {
+    let s = &t.shape;
+    Tensor::from_data(TensorData::new(t.values.clone(), [s[0], s[1], s[2], s[3]]), &device())
+}
+
+/// Runs the engine over the golden run's steps and checks every golden tensor it recorded.
+fn check_run(checkpoint: &str, golden_file: &str, steps: usize) {
+    let mut engine = Engine::load(golden(checkpoint), &LoadOptions::default(), &device()).expect("load");
+    let golden = read_safetensors(&golden(golden_file));
+    let mut checked = BTreeSet::new();
+    let mut worst = (0.0f32, String::new());
+    for step in 0..steps {
+        let input = &golden[&format!("step{step}.input")];
+        let mut trace = Trace::default();
+        engine.step_traced(input_tensor(input), &mut trace).expect("step");
+        for (name, data) in &trace.tensors {
+            let key = if name.starts_with("pos_embed") { name.clone() } else { format!("step{step}.{name}") };
+            let Some(expected) = golden.get(&key) else { continue };
+            let ours: Vec<f32> = data.try_to_vec().expect("f32 data");
+            assert_eq!(data.shape().to_vec(), expected.shape, "{key}: shape");
+            let diff = max_abs_diff(&ours, &expected.values);
+            let bound = if name == "depth" { 1e-5 } else { 5e-5 * max_abs(&expected.values).max(1.0) };
+            assert!(diff <= bound, "{key}: max |rust − golden| = {diff:e} > {bound:e}");
+            let rel = diff / max_abs(&expected.values).max(1.0);
+            if rel > worst.0 {
+                worst = (rel, key.clone());
+            }
+            checked.insert(key);
+        }
+    }
+    let all: BTreeSet<String> = golden.keys().cloned().collect();
+    let missed: Vec<_> = all.difference(&checked).collect();
+    assert!(missed.is_empty(), "golden tensors never compared: {missed:?}");
+    eprintln!("{golden_file} via {checkpoint}: {} tensors, worst relative {:e} ({})", checked.len(), worst.0, worst.1);
+}
+
+#[test]
+fn pth_checkpoint_matches_golden_48x80() {
+    check_run("tiny.pth.tar", "tiny.golden.safetensors", 3);
+}
+
+#[test]
+fn safetensors_checkpoint_matches_golden_48x80() {
+    check_run("tiny.safetensors", "tiny.golden.safetensors", 3);
+}
+
+#[test]
+fn pth_checkpoint_matches_golden_64x96() {
+    check_run("tiny.pth.tar", "tiny.golden64x96.safetensors", 2);
+}
+
+#[test]
+fn safetensors_checkpoint_matches_golden_64x96() {
+    check_run("tiny.safetensors", "tiny.golden64x96.safetensors", 2);
+}
