@@ -8,7 +8,7 @@ use burn::tensor::activation::softmax;
 use burn::tensor::{Int, Tensor, TensorData};
 
 use super::grid::{relative_position_index, WindowLayout};
-use crate::weights::{Result, WeightLoader};
+use crate::weights::{Init, Result, WeightLoader};
 
 /// The learnt `[(2ws−1)², heads]` bias table, expanded once to `[heads, ws², ws²]`.
 #[derive(Module, Debug)]
@@ -27,7 +27,7 @@ impl RelativePositionBias {
         let m = window * window;
         vb.check_index("relative_position_index", &[m, m], &relative_position_index(window))?;
         Ok(Self {
-            relative_position_bias_table: vb.param("relative_position_bias_table", [t, heads])?,
+            relative_position_bias_table: vb.param("relative_position_bias_table", [t, heads], Init::TruncNormal(0.02))?,
             window,
             frozen: None,
         })

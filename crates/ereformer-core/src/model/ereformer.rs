@@ -18,7 +18,7 @@ use super::patch_embed::PatchEmbed;
 use super::patch_merge::PatchMerging;
 use super::patch_split::PatchSplitting;
 use super::swin::SwinBlock;
-use crate::weights::{Checkpoint, Result, WeightLoader};
+use crate::weights::{Checkpoint, CheckpointFormat, Init, Result, WeightLoader};
 
 /// Side of the grids the GRViT position embeddings were learnt on, at scale 0 (224/4).
 const POS_EMBED_GRID: usize = 56;
@@ -116,6 +116,26 @@ impl Ereformer {
         WeightLoader::with(checkpoint, device, |vb| Self::from_loader(vb, config))
     }
 
+    /// A network with freshly drawn weights (the reference's initialisation, spec §15; seeded,
+    /// so the same seed gives the same weights), and those weights as a checkpoint carrying
+    /// `config` in its metadata, ready to be saved.
+    pub fn initialize(config: &EreformerConfig, seed: u64, device: &Device) -> Result<(Self, Checkpoint)> {
+        config.validate().map_err(|reason| crate::weights::WeightsError::Config {
+            path: "<initialised>".into(),
+            reason,
+        })?;
+        let (model, tensors) = WeightLoader::initialize(seed, device, |vb| Self::from_loader(vb, config))?;
+        let model_config = config.to_reference_json();
+        let checkpoint = Checkpoint {
+            path: format!("<initialised, seed {seed}>").into(),
+            format: CheckpointFormat::Safetensors,
+            tensors,
+            full_config: Some(serde_json::json!({ "arch": "E2DepthTransformerRecurrent", "model": model_config, "init_seed": seed })),
+            model_config: Some(model_config),
+        };
+        Ok((model, checkpoint))
+    }
+
     fn from_loader(vb: &WeightLoader, config: &EreformerConfig) -> Result<Self> {
         let ws = config.window_size;
         let heads = config.num_heads;
@@ -148,7 +168,7 @@ impl Ereformer {
         let pos_embeds = (0..4)
             .map(|i| {
                 let g = POS_EMBED_GRID >> i;
-                vb.param(&format!("pos_embed_{i}"), [1, g * g, c[i]])
+                vb.param(&format!("pos_embed_{i}"), [1, g * g, c[i]], Init::TruncNormal(0.02))
             })
             .collect::<Result<Vec<_>>>()?;
         let grvits = (0..4)

@@ -8,7 +8,17 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::{Checkpoint, Result, TensorValues, WeightsError};
+use super::init::{Init, Initializer};
+use super::{Checkpoint, RawTensor, Result, TensorValues, WeightsError};
+
+/// Where a loader's tensors come from.
+#[derive(Clone, Copy)]
+enum Source<'a> {
+    /// A file's tensors, checked against the model's shapes.
+    Checkpoint(&'a Checkpoint),
+    /// Freshly drawn values (a preset with random weights), recorded as they are drawn.
+    Init(&'a RefCell<Initializer>),
+}
 
 /// Gives out a checkpoint's tensors by key with their shapes checked, and remembers which
 /// keys were taken so that [`WeightLoader::finish`] can reject a checkpoint with tensors the
@@ -17,21 +27,35 @@ use super::{Checkpoint, Result, TensorValues, WeightsError};
 /// `prefix` scopes keys the way the state dict nests them (`pp("GRViT_0").pp("norm1")`), so
 /// every constructor names exactly the keys of the reference (spec §12).
 pub struct WeightLoader<'a> {
-    checkpoint: &'a Checkpoint,
+    source: Source<'a>,
     device: Device,
     prefix: String,
     used: &'a RefCell<BTreeSet<String>>,
 }
 
 impl<'a> WeightLoader<'a> {
-    /// Call [`WeightLoader::with`] to get a loader; `used` collects the keys taken.
-    fn new(checkpoint: &'a Checkpoint, device: Device, used: &'a RefCell<BTreeSet<String>>) -> Self {
+    fn root(source: Source<'a>, device: Device, used: &'a RefCell<BTreeSet<String>>) -> Self {
         Self {
-            checkpoint,
+            source,
             device,
             prefix: String::new(),
             used,
         }
+    }
+
+    /// Runs `build` with a loader that draws every tensor afresh (reference-style
+    /// initialisation, seeded), and returns what was built with the drawn tensors as a
+    /// checkpoint that can be saved and loaded again.
+    pub fn initialize<T>(
+        seed: u64,
+        device: &Device,
+        build: impl FnOnce(&WeightLoader<'_>) -> Result<T>,
+    ) -> Result<(T, std::collections::BTreeMap<String, RawTensor>)> {
+        let used = RefCell::new(BTreeSet::new());
+        let init = RefCell::new(Initializer::new(seed));
+        let loader = WeightLoader::root(Source::Init(&init), device.clone(), &used);
+        let built = build(&loader)?;
+        Ok((built, init.into_inner().into_tensors()))
     }
 
     /// Runs `build` with a loader over `checkpoint`, then checks that every floating-point
@@ -43,7 +67,7 @@ impl<'a> WeightLoader<'a> {
         build: impl FnOnce(&WeightLoader<'_>) -> Result<T>,
     ) -> Result<T> {
         let used = RefCell::new(BTreeSet::new());
-        let loader = WeightLoader::new(checkpoint, device.clone(), &used);
+        let loader = WeightLoader::root(Source::Checkpoint(checkpoint), device.clone(), &used);
         let built = build(&loader)?;
         let used = used.into_inner();
         let unexpected: Vec<String> = checkpoint
@@ -66,7 +90,7 @@ impl<'a> WeightLoader<'a> {
     pub fn pp(&self, name: impl AsRef<str>) -> WeightLoader<'a> {
         let name = name.as_ref();
         WeightLoader {
-            checkpoint: self.checkpoint,
+            source: self.source,
             device: self.device.clone(),
             prefix: if self.prefix.is_empty() {
                 name.to_owned()
@@ -89,12 +113,19 @@ impl<'a> WeightLoader<'a> {
         }
     }
 
-    /// The values of `name`, which must have exactly `shape`.
-    pub fn values(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+    /// The values of `name`, which must have exactly `shape`; `init` says how to draw them
+    /// when the loader initialises instead of reading.
+    pub fn values(&self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>> {
         let key = self.key(name);
-        let path = || self.checkpoint.path.clone();
-        let raw = self
-            .checkpoint
+        let checkpoint = match self.source {
+            Source::Checkpoint(c) => c,
+            Source::Init(initializer) => {
+                self.used.borrow_mut().insert(key.clone());
+                return Ok(initializer.borrow_mut().draw(key, shape, init));
+            }
+        };
+        let path = || checkpoint.path.clone();
+        let raw = checkpoint
             .tensors
             .get(&key)
             .ok_or_else(|| WeightsError::MissingKey {
@@ -123,20 +154,22 @@ impl<'a> WeightLoader<'a> {
     }
 
     /// A parameter tensor of rank `D`.
-    pub fn tensor<const D: usize>(&self, name: &str, shape: [usize; D]) -> Result<Tensor<D>> {
-        let values = self.values(name, &shape)?;
+    pub fn tensor<const D: usize>(&self, name: &str, shape: [usize; D], init: Init) -> Result<Tensor<D>> {
+        let values = self.values(name, &shape, init)?;
         Ok(Tensor::from_data(TensorData::new(values, shape), &self.device))
     }
 
-    pub fn param<const D: usize>(&self, name: &str, shape: [usize; D]) -> Result<Param<Tensor<D>>> {
-        Ok(Param::from_tensor(self.tensor(name, shape)?))
+    pub fn param<const D: usize>(&self, name: &str, shape: [usize; D], init: Init) -> Result<Param<Tensor<D>>> {
+        Ok(Param::from_tensor(self.tensor(name, shape, init)?))
     }
 
     /// `Linear(d_in → d_out)` from `weight [d_out, d_in]` (PyTorch layout) and `bias [d_out]`.
     pub fn linear(&self, d_in: usize, d_out: usize, bias: bool) -> Result<Linear> {
-        let weight = self.tensor("weight", [d_out, d_in])?;
+        // PyTorch's default Linear weights (the reference's own init leaves them, spec §15),
+        // biases zeroed by its `init_weights()`.
+        let weight = self.tensor("weight", [d_out, d_in], Init::fan_in_uniform(d_in))?;
         let bias = if bias {
-            Some(self.param("bias", [d_out])?)
+            Some(self.param("bias", [d_out], Init::Zeros)?)
         } else {
             None
         };
@@ -149,8 +182,8 @@ impl<'a> WeightLoader<'a> {
 
     pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<LayerNorm> {
         let mut norm = LayerNormConfig::new(dim).with_epsilon(eps).init(&self.device);
-        norm.gamma = self.param("weight", [dim])?;
-        norm.beta = Some(self.param("bias", [dim])?);
+        norm.gamma = self.param("weight", [dim], Init::Ones)?;
+        norm.beta = Some(self.param("bias", [dim], Init::Zeros)?);
         Ok(norm)
     }
 
@@ -167,18 +200,27 @@ impl<'a> WeightLoader<'a> {
             .with_stride([stride, stride])
             .with_padding(PaddingConfig2d::Explicit(padding, padding, padding, padding))
             .init(&self.device);
-        conv.weight = self.param("weight", [c_out, c_in, kernel, kernel])?;
-        conv.bias = Some(self.param("bias", [c_out])?);
+        let fan_in = c_in * kernel * kernel;
+        conv.weight = self.param("weight", [c_out, c_in, kernel, kernel], Init::fan_in_uniform(fan_in))?;
+        conv.bias = Some(self.param("bias", [c_out], Init::fan_in_uniform(fan_in))?);
         Ok(conv)
     }
 
     /// Checks an int64 index buffer against the values the model derives, when present.
     pub fn check_index(&self, name: &str, shape: &[usize], expected: &[i64]) -> Result<()> {
         let key = self.key(name);
-        let Some(raw) = self.checkpoint.tensors.get(&key) else {
+        let checkpoint = match self.source {
+            Source::Checkpoint(c) => c,
+            Source::Init(initializer) => {
+                // Written out like the reference's buffer so the file loads there too.
+                initializer.borrow_mut().record_index(key, shape, expected);
+                return Ok(());
+            }
+        };
+        let Some(raw) = checkpoint.tensors.get(&key) else {
             return Ok(());
         };
-        let path = || self.checkpoint.path.clone();
+        let path = || checkpoint.path.clone();
         if raw.shape != shape {
             return Err(WeightsError::ShapeMismatch {
                 path: path(),
@@ -203,8 +245,4 @@ impl<'a> WeightLoader<'a> {
         Ok(())
     }
 
-    /// The shape of `name` below the prefix, if present (to derive hyper-parameters).
-    pub fn shape_of(&self, name: &str) -> Option<&'a [usize]> {
-        self.checkpoint.shape(&self.key(name))
-    }
 }

@@ -10,10 +10,12 @@
 
 mod checkpoint;
 mod convert;
+mod init;
 mod loader;
 
 pub use checkpoint::{Checkpoint, CheckpointFormat, RawTensor, TensorValues, REFERENCE_PREFIX};
 pub use convert::{save_safetensors, StorageDtype};
+pub use init::Init;
 pub use loader::WeightLoader;
 
 use std::path::PathBuf;
