@@ -13,11 +13,20 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Benchmark one network step on random inputs.
+    Bench(commands::bench::BenchArgs),
+    /// Convert a checkpoint to safetensors (with its configuration in the metadata).
+    Convert(commands::convert::ConvertArgs),
+    /// Write untrained, seeded weights for a preset.
+    Init(commands::init::InitArgs),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Bench(args) => commands::bench::run(args),
+        Command::Convert(args) => commands::convert::run(args),
+        Command::Init(args) => commands::init::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -5,7 +5,9 @@ mod common;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use common::{golden, max_abs_diff, read_safetensors};
-use ereformer_core::engine::{tensor_to_array4, Engine, EngineError, LoadOptions, SizeChangePolicy, EngineConfig};
+use ereformer_core::engine::{
+    tensor_to_array4, Engine, EngineConfig, EngineError, LoadOptions, SizeChangePolicy,
+};
 use ereformer_core::model::{Ereformer, Preset};
 use ereformer_core::weights::{save_safetensors, Checkpoint, StorageDtype, WeightsError};
 
@@ -14,7 +16,8 @@ fn device() -> Device {
 }
 
 fn tiny_engine() -> Engine {
-    Engine::load(golden("tiny.pth.tar"), &LoadOptions::default(), &device()).expect("tiny checkpoint loads")
+    Engine::load(golden("tiny.pth.tar"), &LoadOptions::default(), &device())
+        .expect("tiny checkpoint loads")
 }
 
 fn golden_input(name: &str) -> Tensor<4> {
@@ -34,11 +37,17 @@ fn reset_then_rerun_reproduces_step_zero() {
     let second = values(engine.step(golden_input("step1.input")).unwrap());
     engine.reset();
     let again = values(engine.step(golden_input("step0.input")).unwrap());
-    assert_eq!(first, again, "after reset the state starts from zeros again");
+    assert_eq!(
+        first, again,
+        "after reset the state starts from zeros again"
+    );
     // And the carried state matters: step 1 on a fresh engine differs from step 1 after step 0.
     let mut fresh = tiny_engine();
     let cold = values(fresh.step(golden_input("step1.input")).unwrap());
-    assert!(max_abs_diff(&second, &cold) > 1e-4, "state carried across steps changes the output");
+    assert!(
+        max_abs_diff(&second, &cold) > 1e-4,
+        "state carried across steps changes the output"
+    );
 }
 
 #[test]
@@ -60,31 +69,50 @@ fn batch_elements_keep_their_own_states() {
 
 #[test]
 fn any_input_size_runs() {
-    let mut engine = tiny_engine().with_settings(EngineConfig { on_size_change: SizeChangePolicy::Reset });
+    let mut engine = tiny_engine().with_settings(EngineConfig {
+        on_size_change: SizeChangePolicy::Reset,
+    });
     for (h, w) in [(260, 346), (40, 72), (16, 16), (1, 1), (7, 9)] {
         let x = Tensor::<4>::ones([1, 3, h, w], &device()).mul_scalar(0.5);
         let depth = tensor_to_array4(engine.step(x).unwrap()).unwrap();
         assert_eq!(depth.shape(), &[1, 1, h, w]);
-        assert!(depth.iter().all(|v| v.is_finite() && *v > 0.0 && *v < 1.0), "{h}x{w}: depth in (0,1)");
+        assert!(
+            depth.iter().all(|v| v.is_finite() && *v > 0.0 && *v < 1.0),
+            "{h}x{w}: depth in (0,1)"
+        );
     }
 }
 
 #[test]
 fn size_change_with_state_is_a_clear_error_by_default() {
     let mut engine = tiny_engine();
-    engine.step(Tensor::zeros([1, 3, 48, 80], &device())).unwrap();
-    let err = engine.step(Tensor::zeros([1, 3, 64, 96], &device())).unwrap_err();
+    engine
+        .step(Tensor::zeros([1, 3, 48, 80], &device()))
+        .unwrap();
+    let err = engine
+        .step(Tensor::zeros([1, 3, 64, 96], &device()))
+        .unwrap_err();
     assert!(matches!(err, EngineError::SizeChanged { .. }), "{err}");
-    assert!(err.to_string().contains("48, 80") && err.to_string().contains("64, 96"), "{err}");
+    assert!(
+        err.to_string().contains("48, 80") && err.to_string().contains("64, 96"),
+        "{err}"
+    );
     engine.reset();
-    engine.step(Tensor::zeros([1, 3, 64, 96], &device())).unwrap();
+    engine
+        .step(Tensor::zeros([1, 3, 64, 96], &device()))
+        .unwrap();
 }
 
 #[test]
 fn wrong_channel_count_is_an_error() {
     let mut engine = tiny_engine();
-    let err = engine.step(Tensor::zeros([1, 5, 48, 80], &device())).unwrap_err();
-    assert!(err.to_string().contains("5 channels") && err.to_string().contains("takes 3"), "{err}");
+    let err = engine
+        .step(Tensor::zeros([1, 5, 48, 80], &device()))
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("5 channels") && err.to_string().contains("takes 3"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -117,7 +145,10 @@ fn missing_unexpected_and_misshaped_keys_are_named() {
     let err = tampered(|c| {
         c.tensors.remove(key);
     });
-    assert!(matches!(&err, WeightsError::MissingKey { key: k, expected, .. } if k == key && expected == &vec![12, 12]), "{err}");
+    assert!(
+        matches!(&err, WeightsError::MissingKey { key: k, expected, .. } if k == key && expected == &vec![12, 12]),
+        "{err}"
+    );
 
     let err = tampered(|c| {
         let mut t = c.tensors[key].clone();
@@ -125,7 +156,10 @@ fn missing_unexpected_and_misshaped_keys_are_named() {
         c.tensors.insert(key.into(), t);
     });
     let text = err.to_string();
-    assert!(text.contains(key) && text.contains("[6, 24]") && text.contains("[12, 12]"), "{text}");
+    assert!(
+        text.contains(key) && text.contains("[6, 24]") && text.contains("[12, 12]"),
+        "{text}"
+    );
 
     let err = tampered(|c| {
         let t = c.tensors[key].clone();
@@ -137,9 +171,17 @@ fn missing_unexpected_and_misshaped_keys_are_named() {
 #[test]
 fn config_disagreeing_with_weights_is_an_error() {
     let checkpoint = Checkpoint::open(golden("tiny.pth.tar")).unwrap();
-    let options = LoadOptions { config_file: None, overrides: Some(serde_json::json!({ "num_heads": [3, 3, 4, 6] })) };
-    let err = Engine::from_checkpoint(&checkpoint, &options, &device()).err().expect("must fail");
-    assert!(err.to_string().contains("num_heads") || err.to_string().contains("weights have"), "{err}");
+    let options = LoadOptions {
+        config_file: None,
+        overrides: Some(serde_json::json!({ "num_heads": [3, 3, 4, 6] })),
+    };
+    let err = Engine::from_checkpoint(&checkpoint, &options, &device())
+        .err()
+        .expect("must fail");
+    assert!(
+        err.to_string().contains("num_heads") || err.to_string().contains("weights have"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -165,7 +207,10 @@ fn converted_checkpoint_gives_identical_results() {
     let mut a = Engine::from_checkpoint(&checkpoint, &LoadOptions::default(), &device()).unwrap();
     let mut b = Engine::from_checkpoint(&converted, &LoadOptions::default(), &device()).unwrap();
     let x = golden_input("step0.input");
-    assert_eq!(values(a.step(x.clone()).unwrap()), values(b.step(x).unwrap()));
+    assert_eq!(
+        values(a.step(x.clone()).unwrap()),
+        values(b.step(x).unwrap())
+    );
 }
 
 #[test]
@@ -174,7 +219,11 @@ fn initialised_preset_round_trips_through_a_file() {
     let (model, checkpoint) = Ereformer::initialize(&config, 7, &device()).unwrap();
     let (_, again) = Ereformer::initialize(&config, 7, &device()).unwrap();
     assert_eq!(checkpoint.tensors, again.tensors, "same seed, same weights");
-    assert_eq!(checkpoint.tensors.len(), 466, "every key of the reference's state dict");
+    assert_eq!(
+        checkpoint.tensors.len(),
+        466,
+        "every key of the reference's state dict"
+    );
     let dir = std::env::temp_dir().join(format!("ereformer-init-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("tiny-random.safetensors");
@@ -184,7 +233,10 @@ fn initialised_preset_round_trips_through_a_file() {
     let mut direct = Engine::new(model, config, device());
     let mut from_file = loaded;
     let x = golden_input("step0.input");
-    let (a, b) = (values(direct.step(x.clone()).unwrap()), values(from_file.step(x).unwrap()));
+    let (a, b) = (
+        values(direct.step(x.clone()).unwrap()),
+        values(from_file.step(x).unwrap()),
+    );
     // f16 storage rounds the weights: close, not identical.
     assert!(max_abs_diff(&a, &b) < 5e-3, "{}", max_abs_diff(&a, &b));
 }

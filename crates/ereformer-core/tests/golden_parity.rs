@@ -17,27 +17,46 @@ fn device() -> Device {
 
 fn input_tensor(t: &GoldenTensor) -> Tensor<4> {
     let s = &t.shape;
-    Tensor::from_data(TensorData::new(t.values.clone(), [s[0], s[1], s[2], s[3]]), &device())
+    Tensor::from_data(
+        TensorData::new(t.values.clone(), [s[0], s[1], s[2], s[3]]),
+        &device(),
+    )
 }
 
 /// Runs the engine over the golden run's steps and checks every golden tensor it recorded.
 fn check_run(checkpoint: &str, golden_file: &str, steps: usize) {
-    let mut engine = Engine::load(golden(checkpoint), &LoadOptions::default(), &device()).expect("load");
+    let mut engine =
+        Engine::load(golden(checkpoint), &LoadOptions::default(), &device()).expect("load");
     let golden = read_safetensors(&golden(golden_file));
     let mut checked = BTreeSet::new();
     let mut worst = (0.0f32, String::new());
     for step in 0..steps {
         let input = &golden[&format!("step{step}.input")];
         let mut trace = Trace::default();
-        engine.step_traced(input_tensor(input), &mut trace).expect("step");
+        engine
+            .step_traced(input_tensor(input), &mut trace)
+            .expect("step");
         for (name, data) in &trace.tensors {
-            let key = if name.starts_with("pos_embed") { name.clone() } else { format!("step{step}.{name}") };
-            let Some(expected) = golden.get(&key) else { continue };
+            let key = if name.starts_with("pos_embed") {
+                name.clone()
+            } else {
+                format!("step{step}.{name}")
+            };
+            let Some(expected) = golden.get(&key) else {
+                continue;
+            };
             let ours: Vec<f32> = data.try_to_vec().expect("f32 data");
             assert_eq!(data.shape().to_vec(), expected.shape, "{key}: shape");
             let diff = max_abs_diff(&ours, &expected.values);
-            let bound = if name == "depth" { 1e-5 } else { 5e-5 * max_abs(&expected.values).max(1.0) };
-            assert!(diff <= bound, "{key}: max |rust − golden| = {diff:e} > {bound:e}");
+            let bound = if name == "depth" {
+                1e-5
+            } else {
+                5e-5 * max_abs(&expected.values).max(1.0)
+            };
+            assert!(
+                diff <= bound,
+                "{key}: max |rust − golden| = {diff:e} > {bound:e}"
+            );
             let rel = diff / max_abs(&expected.values).max(1.0);
             if rel > worst.0 {
                 worst = (rel, key.clone());
@@ -47,8 +66,16 @@ fn check_run(checkpoint: &str, golden_file: &str, steps: usize) {
     }
     let all: BTreeSet<String> = golden.keys().cloned().collect();
     let missed: Vec<_> = all.difference(&checked).collect();
-    assert!(missed.is_empty(), "golden tensors never compared: {missed:?}");
-    eprintln!("{golden_file} via {checkpoint}: {} tensors, worst relative {:e} ({})", checked.len(), worst.0, worst.1);
+    assert!(
+        missed.is_empty(),
+        "golden tensors never compared: {missed:?}"
+    );
+    eprintln!(
+        "{golden_file} via {checkpoint}: {} tensors, worst relative {:e} ({})",
+        checked.len(),
+        worst.0,
+        worst.1
+    );
 }
 
 #[test]

@@ -1,1 +1,83 @@
-//! One module per subcommand.
+//! One module per subcommand; shared argument types live here.
+
+pub mod bench;
+pub mod convert;
+pub mod init;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use burn::tensor::Device;
+use clap::{Args, ValueEnum};
+use ereformer_core::engine::{Engine, LoadOptions};
+
+/// The compute backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DeviceArg {
+    /// burn's CPU backend (`flex`).
+    Cpu,
+    /// burn's wgpu backend (Vulkan/Metal/DX12; needs a build with `--features wgpu`).
+    Wgpu,
+}
+
+impl DeviceArg {
+    pub fn device(self) -> anyhow::Result<Device> {
+        match self {
+            DeviceArg::Cpu => Ok(Device::flex()),
+            #[cfg(feature = "wgpu")]
+            DeviceArg::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            #[cfg(not(feature = "wgpu"))]
+            DeviceArg::Wgpu => anyhow::bail!(
+                "this ereformer was built without wgpu support (rebuild with `--features wgpu`)"
+            ),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceArg::Cpu => "cpu",
+            DeviceArg::Wgpu => "wgpu",
+        }
+    }
+}
+
+/// Where the network comes from: a checkpoint and, optionally, its configuration.
+#[derive(Debug, Args)]
+pub struct WeightsArgs {
+    /// Checkpoint: the reference trainer's `.pth.tar`, or safetensors with the same keys.
+    #[arg(short, long, value_name = "FILE")]
+    pub weights: PathBuf,
+    /// JSON configuration used when the checkpoint carries none (the whole trainer config or
+    /// its `model` section).
+    #[arg(long, value_name = "JSON")]
+    pub config: Option<PathBuf>,
+    /// Backend to run on.
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    pub device: DeviceArg,
+}
+
+impl WeightsArgs {
+    pub fn load_engine(&self) -> anyhow::Result<Engine> {
+        let device = self.device.device()?;
+        let options = LoadOptions {
+            config_file: self.config.as_deref().map(read_json).transpose()?,
+            overrides: None,
+        };
+        Engine::load(&self.weights, &options, &device)
+            .with_context(|| format!("loading weights {}", self.weights.display()))
+    }
+}
+
+pub fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
+}
+
+/// Refuses to replace an existing output unless `force`.
+pub fn check_overwrite(path: &Path, force: bool) -> anyhow::Result<()> {
+    if path.exists() && !force {
+        anyhow::bail!("{} exists; pass --force to overwrite it", path.display());
+    }
+    Ok(())
+}

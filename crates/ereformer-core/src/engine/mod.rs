@@ -82,13 +82,25 @@ impl Engine {
     }
 
     /// Loads a `.pth.tar` or safetensors checkpoint onto `device`.
-    pub fn load(path: impl AsRef<Path>, options: &LoadOptions, device: &Device) -> Result<Self, EngineError> {
+    pub fn load(
+        path: impl AsRef<Path>,
+        options: &LoadOptions,
+        device: &Device,
+    ) -> Result<Self, EngineError> {
         let checkpoint = Checkpoint::open(path)?;
         Self::from_checkpoint(&checkpoint, options, device)
     }
 
-    pub fn from_checkpoint(checkpoint: &Checkpoint, options: &LoadOptions, device: &Device) -> Result<Self, EngineError> {
-        let config = EreformerConfig::resolve(checkpoint, options.config_file.as_ref(), options.overrides.as_ref())?;
+    pub fn from_checkpoint(
+        checkpoint: &Checkpoint,
+        options: &LoadOptions,
+        device: &Device,
+    ) -> Result<Self, EngineError> {
+        let config = EreformerConfig::resolve(
+            checkpoint,
+            options.config_file.as_ref(),
+            options.overrides.as_ref(),
+        )?;
         let model = Ereformer::load(checkpoint, &config, device)?;
         Ok(Self::new(model, config, device.clone()))
     }
@@ -130,7 +142,11 @@ impl Engine {
 
     /// Replaces the carried state with one taken earlier from an engine of the same network at
     /// `(batch, height, width)`.
-    pub fn set_state(&mut self, state: RecurrentState, size: (usize, usize, usize)) -> Result<(), EngineError> {
+    pub fn set_state(
+        &mut self,
+        state: RecurrentState,
+        size: (usize, usize, usize),
+    ) -> Result<(), EngineError> {
         if let Some(states) = &state.states {
             let grids = crate::model::grid::scale_grids(size.1, size.2);
             for (i, s) in states.iter().enumerate() {
@@ -165,7 +181,12 @@ impl Engine {
         if let Some(from) = self.state_size {
             if from != (b, h, w) {
                 match self.settings.on_size_change {
-                    SizeChangePolicy::Error => return Err(EngineError::SizeChanged { from, to: (b, h, w) }),
+                    SizeChangePolicy::Error => {
+                        return Err(EngineError::SizeChanged {
+                            from,
+                            to: (b, h, w),
+                        })
+                    }
                     SizeChangePolicy::Reset => self.reset(),
                 }
             }
@@ -182,14 +203,25 @@ impl Engine {
     }
 
     /// [`Engine::step`], recording every named intermediate into `trace`.
-    pub fn step_traced(&mut self, input: Tensor<4>, trace: &mut Trace) -> Result<Tensor<4>, EngineError> {
+    pub fn step_traced(
+        &mut self,
+        input: Tensor<4>,
+        trace: &mut Trace,
+    ) -> Result<Tensor<4>, EngineError> {
         self.step_inner(input, Some(trace))
     }
 
-    fn step_inner(&mut self, input: Tensor<4>, trace: Option<&mut Trace>) -> Result<Tensor<4>, EngineError> {
+    fn step_inner(
+        &mut self,
+        input: Tensor<4>,
+        trace: Option<&mut Trace>,
+    ) -> Result<Tensor<4>, EngineError> {
         let dims = input.dims();
         self.prepare(dims)?;
-        let resolution = self.resolution.as_ref().ok_or_else(|| EngineError::State("no resolution".into()))?;
+        let resolution = self
+            .resolution
+            .as_ref()
+            .ok_or_else(|| EngineError::State("no resolution".into()))?;
         let (depth, state) = self.model.forward(input, &self.state, resolution, trace);
         self.state = state;
         self.state_size = Some((dims[0], dims[2], dims[3]));

@@ -25,9 +25,17 @@ impl RelativePositionBias {
     pub fn load(vb: &WeightLoader, window: usize, heads: usize) -> Result<Self> {
         let t = (2 * window - 1) * (2 * window - 1);
         let m = window * window;
-        vb.check_index("relative_position_index", &[m, m], &relative_position_index(window))?;
+        vb.check_index(
+            "relative_position_index",
+            &[m, m],
+            &relative_position_index(window),
+        )?;
         Ok(Self {
-            relative_position_bias_table: vb.param("relative_position_bias_table", [t, heads], Init::TruncNormal(0.02))?,
+            relative_position_bias_table: vb.param(
+                "relative_position_bias_table",
+                [t, heads],
+                Init::TruncNormal(0.02),
+            )?,
             window,
             frozen: None,
         })

@@ -21,7 +21,13 @@ pub struct CrossSwinBlock {
 }
 
 impl CrossSwinBlock {
-    pub fn load(vb: &WeightLoader, dim: usize, heads: usize, window: usize, shifted: bool) -> Result<Self> {
+    pub fn load(
+        vb: &WeightLoader,
+        dim: usize,
+        heads: usize,
+        window: usize,
+        shifted: bool,
+    ) -> Result<Self> {
         Ok(Self {
             norm1: vb.pp("norm1").layer_norm(dim, 1e-5)?,
             norm2: vb.pp("norm2").layer_norm(dim, 1e-5)?,
@@ -34,7 +40,9 @@ impl CrossSwinBlock {
 
     /// `q` the decoder's map, `g` the GRViT output at the same scale.
     pub fn forward(&self, q: Tensor<3>, g: Tensor<3>, layout: &WindowLayout) -> Tensor<3> {
-        let attended = self.attn.forward(self.norm1.forward(q.clone()), self.norm2.forward(g), layout);
+        let attended =
+            self.attn
+                .forward(self.norm1.forward(q.clone()), self.norm2.forward(g), layout);
         let q = q + attended;
         q.clone() + self.ffn.forward(self.norm3.forward(q))
     }

@@ -124,12 +124,16 @@ impl EreformerConfig {
             serde_json::from_value(model.clone()).map_err(|e| e.to_string())?;
         if let Some(p) = model.get("patch_size").and_then(Value::as_u64) {
             if p != 4 {
-                return Err(format!("patch_size {p} is not supported (the encoder always uses 4)"));
+                return Err(format!(
+                    "patch_size {p} is not supported (the encoder always uses 4)"
+                ));
             }
         }
         if let Some(n) = model.get("num_decoders").and_then(Value::as_u64) {
             if n != 4 {
-                return Err(format!("num_decoders {n} is not supported (the network has 4 scales)"));
+                return Err(format!(
+                    "num_decoders {n} is not supported (the network has 4 scales)"
+                ));
             }
         }
         if config.in_chans == 0 {
@@ -164,14 +168,19 @@ impl EreformerConfig {
             .shape(proj)
             .ok_or_else(|| err(format!("no `{proj}`: not an EReFormer checkpoint")))?;
         let &[embed_dim, in_chans, 4, 4] = shape else {
-            return Err(err(format!("`{proj}` has shape {shape:?}, expected [C, in, 4, 4]")));
+            return Err(err(format!(
+                "`{proj}` has shape {shape:?}, expected [C, in, 4, 4]"
+            )));
         };
         let mut depths = [0; 4];
         let mut num_heads = [0; 4];
         let mut window_size = 0;
         for i in 0..4 {
             while checkpoint
-                .shape(&format!("SwinTransformer.stages.{i}.blocks.{}.norm1.weight", depths[i]))
+                .shape(&format!(
+                    "SwinTransformer.stages.{i}.blocks.{}.norm1.weight",
+                    depths[i]
+                ))
                 .is_some()
             {
                 depths[i] += 1;
@@ -183,7 +192,9 @@ impl EreformerConfig {
                 .shape(&table)
                 .ok_or_else(|| err(format!("missing `{table}`")))?;
             let &[t, nh] = shape else {
-                return Err(err(format!("`{table}` has shape {shape:?}, expected [T, heads]")));
+                return Err(err(format!(
+                    "`{table}` has shape {shape:?}, expected [T, heads]"
+                )));
             };
             let side = (t as f64).sqrt().round() as usize;
             if side * side != t || side % 2 == 0 {
@@ -221,7 +232,11 @@ impl EreformerConfig {
             .or(config_file.map(|c| c.get("model").unwrap_or(c)))
         {
             Some(Value::Object(map)) => map.clone(),
-            Some(other) => return Err(config_err(format!("the model configuration is not an object: {other}"))),
+            Some(other) => {
+                return Err(config_err(format!(
+                    "the model configuration is not an object: {other}"
+                )))
+            }
             None => match derived.to_reference_json() {
                 Value::Object(map) => map,
                 _ => serde_json::Map::new(),
@@ -229,7 +244,9 @@ impl EreformerConfig {
         };
         if let Some(overrides) = overrides {
             let Value::Object(over) = overrides else {
-                return Err(config_err(format!("overrides must be a JSON object, got {overrides}")));
+                return Err(config_err(format!(
+                    "overrides must be a JSON object, got {overrides}"
+                )));
             };
             for (k, v) in over {
                 merged.insert(k.clone(), v.clone());

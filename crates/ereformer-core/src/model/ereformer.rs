@@ -94,17 +94,80 @@ pub struct RecurrentState {
     pub states: Option<[Tensor<3>; 4]>,
 }
 
-/// Named intermediate tensors of one step, recorded on request (parity tests, debugging).
-/// Names follow `shared/golden/README.md` without the `step{t}.` prefix.
-#[derive(Debug, Default)]
+/// The parts of a step, as the reference's FLOP table splits them (spec §16).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    Encoder,
+    Grvit,
+    Decoder,
+    Head,
+}
+
+/// What a step records besides its result: named intermediate tensors (parity tests,
+/// debugging; names follow `shared/golden/README.md` without the `step{t}.` prefix) and the
+/// time spent in each [`Stage`] (benchmarks; the device is synchronised at stage ends).
+#[derive(Debug)]
 pub struct Trace {
+    pub record_tensors: bool,
+    pub time_stages: bool,
     pub tensors: BTreeMap<String, TensorData>,
+    pub stage_seconds: BTreeMap<Stage, f64>,
+    stage_start: Option<std::time::Instant>,
+}
+
+impl Default for Trace {
+    fn default() -> Self {
+        Self::tensors()
+    }
 }
 
 impl Trace {
+    /// Records every named intermediate.
+    pub fn tensors() -> Self {
+        Self {
+            record_tensors: true,
+            time_stages: false,
+            tensors: BTreeMap::new(),
+            stage_seconds: BTreeMap::new(),
+            stage_start: None,
+        }
+    }
+
+    /// Times the stages only.
+    pub fn timing() -> Self {
+        Self {
+            record_tensors: false,
+            time_stages: true,
+            ..Self::tensors()
+        }
+    }
+
     fn record<const D: usize>(trace: &mut Option<&mut Trace>, name: &str, tensor: &Tensor<D>) {
         if let Some(trace) = trace.as_deref_mut() {
-            trace.tensors.insert(name.to_owned(), tensor.to_data());
+            if trace.record_tensors {
+                trace.tensors.insert(name.to_owned(), tensor.to_data());
+            }
+        }
+    }
+
+    fn begin(trace: &mut Option<&mut Trace>) {
+        if let Some(trace) = trace.as_deref_mut() {
+            if trace.time_stages {
+                trace.stage_start = Some(std::time::Instant::now());
+            }
+        }
+    }
+
+    /// Ends `stage` once the device has finished the work queued for it.
+    fn end(trace: &mut Option<&mut Trace>, stage: Stage, device: &Device) {
+        if let Some(trace) = trace.as_deref_mut() {
+            if let (true, Some(start)) = (trace.time_stages, trace.stage_start) {
+                let _ = device.sync();
+                let now = std::time::Instant::now();
+                *trace.stage_seconds.entry(stage).or_default() += (now - start).as_secs_f64();
+                trace.stage_start = Some(now);
+            }
         }
     }
 }
@@ -112,25 +175,38 @@ impl Trace {
 impl Ereformer {
     /// Builds the network from a checkpoint's tensors (keys of spec §12). Every shape is checked
     /// and a tensor the network does not use is an error (the reference loads strictly).
-    pub fn load(checkpoint: &Checkpoint, config: &EreformerConfig, device: &Device) -> Result<Self> {
+    pub fn load(
+        checkpoint: &Checkpoint,
+        config: &EreformerConfig,
+        device: &Device,
+    ) -> Result<Self> {
         WeightLoader::with(checkpoint, device, |vb| Self::from_loader(vb, config))
     }
 
     /// A network with freshly drawn weights (the reference's initialisation, spec §15; seeded,
     /// so the same seed gives the same weights), and those weights as a checkpoint carrying
     /// `config` in its metadata, ready to be saved.
-    pub fn initialize(config: &EreformerConfig, seed: u64, device: &Device) -> Result<(Self, Checkpoint)> {
-        config.validate().map_err(|reason| crate::weights::WeightsError::Config {
-            path: "<initialised>".into(),
-            reason,
-        })?;
-        let (model, tensors) = WeightLoader::initialize(seed, device, |vb| Self::from_loader(vb, config))?;
+    pub fn initialize(
+        config: &EreformerConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<(Self, Checkpoint)> {
+        config
+            .validate()
+            .map_err(|reason| crate::weights::WeightsError::Config {
+                path: "<initialised>".into(),
+                reason,
+            })?;
+        let (model, tensors) =
+            WeightLoader::initialize(seed, device, |vb| Self::from_loader(vb, config))?;
         let model_config = config.to_reference_json();
         let checkpoint = Checkpoint {
             path: format!("<initialised, seed {seed}>").into(),
             format: CheckpointFormat::Safetensors,
             tensors,
-            full_config: Some(serde_json::json!({ "arch": "E2DepthTransformerRecurrent", "model": model_config, "init_seed": seed })),
+            full_config: Some(
+                serde_json::json!({ "arch": "E2DepthTransformerRecurrent", "model": model_config, "init_seed": seed }),
+            ),
             model_config: Some(model_config),
         };
         Ok((model, checkpoint))
@@ -146,7 +222,14 @@ impl Ereformer {
                 let stage = enc.pp("stages").pp(i.to_string());
                 let blocks = (0..config.depths[i])
                     .map(|j| {
-                        SwinBlock::load(&stage.pp("blocks").pp(j.to_string()), c[i], heads[i], ws, 4 * c[i], j % 2 == 1)
+                        SwinBlock::load(
+                            &stage.pp("blocks").pp(j.to_string()),
+                            c[i],
+                            heads[i],
+                            ws,
+                            4 * c[i],
+                            j % 2 == 1,
+                        )
                     })
                     .collect::<Result<Vec<_>>>()?;
                 let downsample = if i < 3 {
@@ -168,7 +251,11 @@ impl Ereformer {
         let pos_embeds = (0..4)
             .map(|i| {
                 let g = POS_EMBED_GRID >> i;
-                vb.param(&format!("pos_embed_{i}"), [1, g * g, c[i]], Init::TruncNormal(0.02))
+                vb.param(
+                    &format!("pos_embed_{i}"),
+                    [1, g * g, c[i]],
+                    Init::TruncNormal(0.02),
+                )
             })
             .collect::<Result<Vec<_>>>()?;
         let grvits = (0..4)
@@ -177,7 +264,10 @@ impl Ereformer {
         let bottleneck = |name: &str, shifted: bool| {
             SwinBlock::load(&vb.pp(name), c[3], heads[3], ws, 2 * c[3], shifted)
         };
-        let resblocks = vec![bottleneck("resblock_0", false)?, bottleneck("resblock_1", true)?];
+        let resblocks = vec![
+            bottleneck("resblock_0", false)?,
+            bottleneck("resblock_1", true)?,
+        ];
         let decoder1 = vec![
             bottleneck("decoder1_block0", false)?,
             bottleneck("decoder1_block1", true)?,
@@ -189,12 +279,33 @@ impl Ereformer {
                 let (dim, nh) = (c[scale], heads[scale]);
                 let name = k + 2;
                 Ok(DecoderScale {
-                    split: PatchSplitting::load(&vb.pp(format!("PatchSplitting{}", k + 1)), c[scale + 1], dim)?,
+                    split: PatchSplitting::load(
+                        &vb.pp(format!("PatchSplitting{}", k + 1)),
+                        c[scale + 1],
+                        dim,
+                    )?,
                     queries: (0..2)
-                        .map(|j| CrossSwinBlock::load(&vb.pp(format!("decoder{name}_query{j}")), dim, nh, ws, j == 1))
+                        .map(|j| {
+                            CrossSwinBlock::load(
+                                &vb.pp(format!("decoder{name}_query{j}")),
+                                dim,
+                                nh,
+                                ws,
+                                j == 1,
+                            )
+                        })
                         .collect::<Result<Vec<_>>>()?,
                     blocks: (0..2)
-                        .map(|j| SwinBlock::load(&vb.pp(format!("decoder{name}_block{j}")), dim, nh, ws, 4 * dim, j == 1))
+                        .map(|j| {
+                            SwinBlock::load(
+                                &vb.pp(format!("decoder{name}_block{j}")),
+                                dim,
+                                nh,
+                                ws,
+                                4 * dim,
+                                j == 1,
+                            )
+                        })
                         .collect::<Result<Vec<_>>>()?,
                 })
             })
@@ -220,7 +331,10 @@ impl Ereformer {
         self.resblocks.iter_mut().for_each(SwinBlock::cache_bias);
         self.decoder1.iter_mut().for_each(SwinBlock::cache_bias);
         for scale in &mut self.decoders {
-            scale.queries.iter_mut().for_each(CrossSwinBlock::cache_bias);
+            scale
+                .queries
+                .iter_mut()
+                .for_each(CrossSwinBlock::cache_bias);
             scale.blocks.iter_mut().for_each(SwinBlock::cache_bias);
         }
     }
@@ -243,7 +357,10 @@ impl Ereformer {
                 ]
             })
             .collect();
-        let merges = grids[..3].iter().map(|&g| MergeLayout::new(g, &device)).collect();
+        let merges = grids[..3]
+            .iter()
+            .map(|&g| MergeLayout::new(g, &device))
+            .collect();
         let splits = (0..3)
             .map(|k| SplitLayout::new(grids[3 - k], grids[2 - k], &device))
             .collect();
@@ -253,7 +370,8 @@ impl Ereformer {
             .zip(grids)
             .map(|(p, g)| resize_pos_embed(p.val(), g, &device))
             .collect();
-        let head_resize = BicubicResize::new((grids[0].h, grids[0].w), (height, width), true, &device);
+        let head_resize =
+            BicubicResize::new((grids[0].h, grids[0].w), (height, width), true, &device);
         Resolution {
             height,
             width,
@@ -276,6 +394,8 @@ impl Ereformer {
         mut trace: Option<&mut Trace>,
     ) -> (Tensor<4>, RecurrentState) {
         let t = &mut trace;
+        let device = input.device();
+        Trace::begin(t);
         if t.is_some() {
             for (i, p) in res.pos_embeds.iter().enumerate() {
                 Trace::record(t, &format!("pos_embed_{i}.resized"), p);
@@ -300,6 +420,8 @@ impl Ereformer {
             }
         }
 
+        Trace::end(t, Stage::Encoder, &device);
+
         let previous: [Option<Tensor<3>>; 4] = match &state.states {
             Some(s) => s.clone().map(Some),
             None => [None, None, None, None],
@@ -314,6 +436,8 @@ impl Ereformer {
             g.push(o.out);
             next.push(o.state);
         }
+
+        Trace::end(t, Stage::Grvit, &device);
 
         let g3 = g[3].clone();
         let mut r = g3.clone();
@@ -345,20 +469,35 @@ impl Ereformer {
             }
         }
 
+        Trace::end(t, Stage::Decoder, &device);
+
         let head = self.head.forward(y, res.grids[0], &res.head_resize);
+        Trace::end(t, Stage::Head, &device);
         if t.is_some() {
             Trace::record(t, "norm", &head.norm);
             Trace::record(t, "unflatten", &head.unflatten);
             Trace::record(t, "conv2d0", &head.conv2d0);
             let [b, _, h, w] = head.resized.dims();
-            Trace::record(t, "resized.ch0to7", &head.resized.clone().slice([0..b, 0..8.min(head.resized.dims()[1]), 0..h, 0..w]));
+            Trace::record(
+                t,
+                "resized.ch0to7",
+                &head
+                    .resized
+                    .clone()
+                    .slice([0..b, 0..8.min(head.resized.dims()[1]), 0..h, 0..w]),
+            );
             Trace::record(t, "depth", &head.depth);
         }
         let states: [Tensor<3>; 4] = match next.try_into() {
             Ok(s) => s,
             Err(_) => unreachable!("four GRViT units always give four states"),
         };
-        (head.depth, RecurrentState { states: Some(states) })
+        (
+            head.depth,
+            RecurrentState {
+                states: Some(states),
+            },
+        )
     }
 }
 

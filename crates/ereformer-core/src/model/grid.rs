@@ -94,7 +94,8 @@ impl WindowLayout {
         let (nwr, nwc) = (hp / ws, wp / ws);
         let m = ws * ws;
         let n = grid.tokens();
-        let slot = |pr: usize, pc: usize| ((pr / ws) * nwc + pc / ws) * m + (pr % ws) * ws + pc % ws;
+        let slot =
+            |pr: usize, pc: usize| ((pr / ws) * nwc + pc / ws) * m + (pr % ws) * ws + pc % ws;
 
         let mut partition = vec![n as i64; nwr * nwc * m];
         for pr in 0..hp {
@@ -230,11 +231,13 @@ impl SplitLayout {
         for r in 0..output.h {
             for c in 0..output.w {
                 let (rr, cc) = (r / 2, c / 2);
-                gather.push(if rr < kept_h && cc < kept_w && rr < input.h && cc < input.w {
-                    ((rr * input.w + cc) * 4 + 2 * (r % 2) + c % 2) as i64
-                } else {
-                    zero
-                });
+                gather.push(
+                    if rr < kept_h && cc < kept_w && rr < input.h && cc < input.w {
+                        ((rr * input.w + cc) * 4 + 2 * (r % 2) + c % 2) as i64
+                    } else {
+                        zero
+                    },
+                );
             }
         }
         Self {
@@ -248,7 +251,10 @@ impl SplitLayout {
     pub fn scatter(&self, y: Tensor<3>) -> Tensor<3> {
         let [b, n_in, c4] = y.dims();
         let c = c4 / 4;
-        let parts = y.reshape([b, n_in, c, 4]).swap_dims(2, 3).reshape([b, n_in * 4, c]);
+        let parts = y
+            .reshape([b, n_in, c, 4])
+            .swap_dims(2, 3)
+            .reshape([b, n_in * 4, c]);
         with_zero_token(parts).select(1, self.gather.clone())
     }
 }
@@ -262,7 +268,10 @@ mod tests {
         let g = scale_grids(48, 80);
         assert_eq!(g.map(|g| (g.h, g.w)), [(12, 20), (6, 10), (3, 5), (2, 3)]);
         let g = scale_grids(260, 346);
-        assert_eq!(g.map(|g| (g.h, g.w)), [(65, 87), (33, 44), (17, 22), (9, 11)]);
+        assert_eq!(
+            g.map(|g| (g.h, g.w)),
+            [(65, 87), (33, 44), (17, 22), (9, 11)]
+        );
     }
 
     #[test]

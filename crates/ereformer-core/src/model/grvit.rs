@@ -52,7 +52,12 @@ impl Grvit {
             proj: vb.pp("proj").linear(dim, dim, true)?,
             norm3: vb.pp("norm3").layer_norm(dim, 1e-5)?,
             update_gate: vb.pp("update_gate").linear(2 * dim, dim, true)?,
-            mlp: FeedForward::load(&vb.pp("mlp").pp("fc1"), &vb.pp("mlp").pp("fc2"), dim, 2 * dim)?,
+            mlp: FeedForward::load(
+                &vb.pp("mlp").pp("fc1"),
+                &vb.pp("mlp").pp("fc2"),
+                dim,
+                2 * dim,
+            )?,
             heads,
         })
     }
@@ -79,6 +84,10 @@ impl Grvit {
         let u = sigmoid(self.update_gate.forward(Tensor::cat(vec![x, s.clone()], 2)));
         let state = s * (u.clone().neg().add_scalar(1.0)) + a.clone() * u;
         let out = out.clone() + self.mlp.forward(self.norm3.forward(out));
-        GrvitOutput { out, state, attn: a }
+        GrvitOutput {
+            out,
+            state,
+            attn: a,
+        }
     }
 }

@@ -39,7 +39,10 @@ impl Head {
         Ok(Self {
             norm: top.pp("norm").layer_norm(dim, 1e-6)?,
             conv2d0: top.pp("conv2d0").conv2d([dim, HEAD_WIDTH], 3, 1, 1)?,
-            conv1: top.pp("head").pp("0").conv2d([HEAD_WIDTH, HEAD_HIDDEN], 3, 1, 1)?,
+            conv1: top
+                .pp("head")
+                .pp("0")
+                .conv2d([HEAD_WIDTH, HEAD_HIDDEN], 3, 1, 1)?,
             conv2: top.pp("head").pp("2").conv2d([HEAD_HIDDEN, 1], 1, 1, 0)?,
         })
     }
@@ -50,7 +53,10 @@ impl Head {
         let unflatten = norm.clone().swap_dims(1, 2).reshape([b, c, grid.h, grid.w]);
         let conv2d0 = self.conv2d0.forward(unflatten.clone());
         let resized = resize.forward(conv2d0.clone());
-        let depth = sigmoid(self.conv2.forward(relu(self.conv1.forward(resized.clone()))));
+        let depth = sigmoid(
+            self.conv2
+                .forward(relu(self.conv1.forward(resized.clone()))),
+        );
         HeadOutput {
             norm,
             unflatten,

@@ -62,7 +62,12 @@ pub struct BicubicResize {
 }
 
 impl BicubicResize {
-    pub fn new(from: (usize, usize), to: (usize, usize), align_corners: bool, device: &Device) -> Self {
+    pub fn new(
+        from: (usize, usize),
+        to: (usize, usize),
+        align_corners: bool,
+        device: &Device,
+    ) -> Self {
         let rows = bicubic_matrix(from.0, to.0, align_corners);
         let cols = bicubic_matrix(from.1, to.1, align_corners);
         let rows = Tensor::<2>::from_data(TensorData::new(rows, [to.0, from.0]), device);
@@ -96,7 +101,11 @@ mod tests {
         for i in 0..5 {
             for j in 0..5 {
                 let expected = if i == j { 1.0 } else { 0.0 };
-                assert!((m[i * 5 + j] - expected).abs() < 1e-6, "{i},{j}: {}", m[i * 5 + j]);
+                assert!(
+                    (m[i * 5 + j] - expected).abs() < 1e-6,
+                    "{i},{j}: {}",
+                    m[i * 5 + j]
+                );
             }
         }
     }

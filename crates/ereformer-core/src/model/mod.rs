@@ -6,6 +6,7 @@ pub mod casc;
 pub mod config;
 pub mod ereformer;
 pub mod ffn;
+pub mod flops;
 pub mod grid;
 pub mod grvit;
 pub mod head;
@@ -16,4 +17,4 @@ pub mod patch_split;
 pub mod swin;
 
 pub use config::{EreformerConfig, Preset};
-pub use ereformer::{Ereformer, RecurrentState, Resolution, Trace};
+pub use ereformer::{Ereformer, RecurrentState, Resolution, Stage, Trace};

@@ -205,15 +205,16 @@ impl Checkpoint {
                 },
             );
         }
-        let full_config = match metadata.metadata().as_ref().and_then(|m| m.get("config")) {
-            Some(text) => Some(serde_json::from_str::<Value>(text).map_err(|e| {
-                WeightsError::Malformed {
-                    path: path.to_owned(),
-                    reason: format!("metadata `config` is not JSON: {e}"),
-                }
-            })?),
-            None => None,
-        };
+        let full_config =
+            match metadata.metadata().as_ref().and_then(|m| m.get("config")) {
+                Some(text) => Some(serde_json::from_str::<Value>(text).map_err(|e| {
+                    WeightsError::Malformed {
+                        path: path.to_owned(),
+                        reason: format!("metadata `config` is not JSON: {e}"),
+                    }
+                })?),
+                None => None,
+            };
         let model_config = full_config.as_ref().and_then(model_section);
         Ok(Self {
             path: path.to_owned(),
@@ -275,7 +276,9 @@ fn looks_like_safetensors(path: &Path, magic: &[u8]) -> Result<bool> {
 
 fn strip_prefix(name: &str) -> String {
     let name = name.strip_prefix("module.").unwrap_or(name);
-    name.strip_prefix(REFERENCE_PREFIX).unwrap_or(name).to_owned()
+    name.strip_prefix(REFERENCE_PREFIX)
+        .unwrap_or(name)
+        .to_owned()
 }
 
 fn le_f32(bytes: &[u8]) -> Vec<f32> {

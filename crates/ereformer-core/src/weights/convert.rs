@@ -33,7 +33,9 @@ pub fn save_safetensors(
         reason,
     };
     if out.exists() && !force {
-        return Err(write_err("the file exists (pass --force to overwrite)".into()));
+        return Err(write_err(
+            "the file exists (pass --force to overwrite)".into(),
+        ));
     }
     let mut buffers: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
     for (key, tensor) in &checkpoint.tensors {
@@ -78,8 +80,8 @@ pub fn save_safetensors(
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default(),
     );
-    let bytes = safetensors::serialize(views, Some(metadata))
-        .map_err(|e| write_err(e.to_string()))?;
+    let bytes =
+        safetensors::serialize(views, Some(metadata)).map_err(|e| write_err(e.to_string()))?;
     crate::weights::convert::write_atomically(out, &bytes).map_err(write_err)
 }
 

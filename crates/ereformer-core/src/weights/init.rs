@@ -52,7 +52,8 @@ impl Initializer {
                 .map(|_| self.rng.random_range(-bound..=bound) as f32)
                 .collect(),
             Init::TruncNormal(std) => {
-                let normal = Normal::new(0.0, std).unwrap_or_else(|_| Normal::new(0.0, 1.0).expect("unit normal"));
+                let normal = Normal::new(0.0, std)
+                    .unwrap_or_else(|_| Normal::new(0.0, 1.0).expect("unit normal"));
                 (0..n)
                     .map(|_| loop {
                         let v: f64 = normal.sample(&mut self.rng);

@@ -154,12 +154,25 @@ impl<'a> WeightLoader<'a> {
     }
 
     /// A parameter tensor of rank `D`.
-    pub fn tensor<const D: usize>(&self, name: &str, shape: [usize; D], init: Init) -> Result<Tensor<D>> {
+    pub fn tensor<const D: usize>(
+        &self,
+        name: &str,
+        shape: [usize; D],
+        init: Init,
+    ) -> Result<Tensor<D>> {
         let values = self.values(name, &shape, init)?;
-        Ok(Tensor::from_data(TensorData::new(values, shape), &self.device))
+        Ok(Tensor::from_data(
+            TensorData::new(values, shape),
+            &self.device,
+        ))
     }
 
-    pub fn param<const D: usize>(&self, name: &str, shape: [usize; D], init: Init) -> Result<Param<Tensor<D>>> {
+    pub fn param<const D: usize>(
+        &self,
+        name: &str,
+        shape: [usize; D],
+        init: Init,
+    ) -> Result<Param<Tensor<D>>> {
         Ok(Param::from_tensor(self.tensor(name, shape, init)?))
     }
 
@@ -174,14 +187,18 @@ impl<'a> WeightLoader<'a> {
             None
         };
         // burn stores `[d_in, d_out]` so that forward is `x · W`.
-        let mut linear = LinearConfig::new(d_in, d_out).with_bias(false).init(&self.device);
+        let mut linear = LinearConfig::new(d_in, d_out)
+            .with_bias(false)
+            .init(&self.device);
         linear.weight = Param::from_tensor(weight.transpose());
         linear.bias = bias;
         Ok(linear)
     }
 
     pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<LayerNorm> {
-        let mut norm = LayerNormConfig::new(dim).with_epsilon(eps).init(&self.device);
+        let mut norm = LayerNormConfig::new(dim)
+            .with_epsilon(eps)
+            .init(&self.device);
         norm.gamma = self.param("weight", [dim], Init::Ones)?;
         norm.beta = Some(self.param("bias", [dim], Init::Zeros)?);
         Ok(norm)
@@ -198,10 +215,16 @@ impl<'a> WeightLoader<'a> {
         let [c_in, c_out] = channels;
         let mut conv = Conv2dConfig::new(channels, [kernel, kernel])
             .with_stride([stride, stride])
-            .with_padding(PaddingConfig2d::Explicit(padding, padding, padding, padding))
+            .with_padding(PaddingConfig2d::Explicit(
+                padding, padding, padding, padding,
+            ))
             .init(&self.device);
         let fan_in = c_in * kernel * kernel;
-        conv.weight = self.param("weight", [c_out, c_in, kernel, kernel], Init::fan_in_uniform(fan_in))?;
+        conv.weight = self.param(
+            "weight",
+            [c_out, c_in, kernel, kernel],
+            Init::fan_in_uniform(fan_in),
+        )?;
         conv.bias = Some(self.param("bias", [c_out], Init::fan_in_uniform(fan_in))?);
         Ok(conv)
     }
@@ -244,5 +267,4 @@ impl<'a> WeightLoader<'a> {
         self.used.borrow_mut().insert(key);
         Ok(())
     }
-
 }

@@ -1,0 +1,205 @@
+//! `ereformer bench`: step latency, throughput, achieved GFLOP/s against the machine's matrix
+//! multiply, peak memory and a per-stage breakdown, on random inputs.
+
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::module::Module;
+use burn::tensor::{Device, Distribution, Tensor};
+use clap::Args;
+use ereformer_core::engine::{Engine, LoadOptions};
+use ereformer_core::model::flops::{count, GrvitForm};
+use ereformer_core::model::{Ereformer, Preset, Stage, Trace};
+use serde::Serialize;
+
+use super::DeviceArg;
+
+/// Benchmark one network step on random inputs.
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Configuration preset (ignored with --weights, whose configuration is used).
+    #[arg(long, default_value = "swin-t")]
+    pub preset: Preset,
+    /// Benchmark this checkpoint instead of random weights.
+    #[arg(short, long)]
+    pub weights: Option<std::path::PathBuf>,
+    #[arg(long, default_value_t = 256)]
+    pub height: usize,
+    #[arg(long, default_value_t = 336)]
+    pub width: usize,
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Timed steps (the recurrent state is carried across them).
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Untimed steps first.
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    pub device: DeviceArg,
+    /// Skip the reference matrix multiply.
+    #[arg(long)]
+    pub no_sgemm: bool,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Serialize)]
+pub struct BenchReport {
+    pub preset: String,
+    pub height: usize,
+    pub width: usize,
+    pub batch: usize,
+    pub device: String,
+    pub steps: usize,
+    pub median_ms: f64,
+    pub p95_ms: f64,
+    pub mean_ms: f64,
+    pub steps_per_s: f64,
+    pub gflop_per_step: f64,
+    pub gflops: f64,
+    /// A 2048³ f32 matmul through the engine's own backend, in the same run.
+    pub sgemm_gflops: Option<f64>,
+    /// `gflops / sgemm_gflops`.
+    pub sgemm_ratio: Option<f64>,
+    pub peak_rss_mb: Option<f64>,
+    pub weights_mb: f64,
+    pub stages_ms: std::collections::BTreeMap<Stage, f64>,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let idx = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[idx.min(sorted.len() - 1)]
+}
+
+/// Peak resident set size of this process (Linux `VmHWM`), in MiB.
+pub fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// GFLOP/s of a large square f32 matmul on `device` (best of three).
+pub fn sgemm_gflops(device: &Device, n: usize) -> f64 {
+    let a = Tensor::<2>::random([n, n], Distribution::Uniform(-1.0, 1.0), device);
+    let b = Tensor::<2>::random([n, n], Distribution::Uniform(-1.0, 1.0), device);
+    let mut best = f64::INFINITY;
+    for _ in 0..4 {
+        let start = Instant::now();
+        let c = a.clone().matmul(b.clone());
+        let _ = c.into_data();
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    2.0 * (n as f64).powi(3) / best / 1e9
+}
+
+pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    let device = args.device.device()?;
+    let (mut engine, label) = match &args.weights {
+        Some(path) => (
+            Engine::load(path, &LoadOptions::default(), &device)
+                .with_context(|| format!("loading {}", path.display()))?,
+            path.display().to_string(),
+        ),
+        None => {
+            let config = args.preset.config();
+            let (model, _) = Ereformer::initialize(&config, 0, &device)?;
+            (
+                Engine::new(model, config, device.clone()),
+                args.preset.name().to_owned(),
+            )
+        }
+    };
+    let config = engine.config().clone();
+    let weights_mb = engine.model().num_params() as f64 * 4.0 / (1024.0 * 1024.0);
+    let shape = [args.batch, config.in_chans, args.height, args.width];
+    let mut latencies = Vec::with_capacity(args.steps);
+    let mut stages = std::collections::BTreeMap::new();
+    for i in 0..args.warmup + args.steps {
+        let input = Tensor::<4>::random(shape, Distribution::Uniform(0.0, 1.0), &device);
+        let _ = input.clone().into_data(); // materialise before timing
+        let mut trace = Trace::timing();
+        let start = Instant::now();
+        let depth = engine.step_traced(input, &mut trace)?;
+        let _ = depth.into_data();
+        let seconds = start.elapsed().as_secs_f64();
+        if i >= args.warmup {
+            latencies.push(seconds * 1e3);
+            for (stage, s) in trace.stage_seconds {
+                *stages.entry(stage).or_insert(0.0) += s * 1e3 / args.steps as f64;
+            }
+        }
+    }
+    let mut sorted = latencies.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median_ms = percentile(&sorted, 0.5);
+    let mean_ms = latencies.iter().sum::<f64>() / latencies.len().max(1) as f64;
+    let flop =
+        count(&config, args.height, args.width, GrvitForm::Associative).total() * args.batch as f64;
+    let gflops = flop / 1e9 / (median_ms / 1e3);
+    let sgemm = (!args.no_sgemm).then(|| sgemm_gflops(&device, 2048));
+    let report = BenchReport {
+        preset: label,
+        height: args.height,
+        width: args.width,
+        batch: args.batch,
+        device: args.device.name().to_owned(),
+        steps: args.steps,
+        median_ms,
+        p95_ms: percentile(&sorted, 0.95),
+        mean_ms,
+        steps_per_s: 1e3 / median_ms,
+        gflop_per_step: flop / 1e9,
+        gflops,
+        sgemm_gflops: sgemm,
+        sgemm_ratio: sgemm.map(|s| gflops / s),
+        peak_rss_mb: peak_rss_mb(),
+        weights_mb,
+        stages_ms: stages,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_table(&report);
+    }
+    Ok(())
+}
+
+fn print_table(r: &BenchReport) {
+    println!(
+        "ereformer bench: {} at {}x{} (batch {}) on {}",
+        r.preset, r.height, r.width, r.batch, r.device
+    );
+    println!("  steps          {}", r.steps);
+    println!(
+        "  median         {:.1} ms/step   (p95 {:.1}, mean {:.1})",
+        r.median_ms, r.p95_ms, r.mean_ms
+    );
+    println!("  throughput     {:.2} steps/s", r.steps_per_s);
+    println!(
+        "  work           {:.2} GFLOP/step (associative GRViT)",
+        r.gflop_per_step
+    );
+    println!("  achieved       {:.1} GFLOP/s", r.gflops);
+    if let (Some(s), Some(ratio)) = (r.sgemm_gflops, r.sgemm_ratio) {
+        println!(
+            "  sgemm 2048³    {:.1} GFLOP/s on the same backend  → {:.0}% of it",
+            s,
+            ratio * 100.0
+        );
+    }
+    if let Some(m) = r.peak_rss_mb {
+        println!(
+            "  peak RSS       {:.0} MiB (weights {:.0} MiB)",
+            m, r.weights_mb
+        );
+    }
+    for (stage, ms) in &r.stages_ms {
+        println!("  {:<14} {:.1} ms", format!("{stage:?}").to_lowercase(), ms);
+    }
+}
