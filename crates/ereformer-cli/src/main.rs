@@ -13,11 +13,14 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Score predicted depth against ground truth with the reference's metrics.
+    Eval(commands::eval::EvalArgs),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Eval(args) => commands::eval::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

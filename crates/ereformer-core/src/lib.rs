@@ -9,6 +9,7 @@
 //! against ground truth with the reference's metrics.
 
 pub mod binning;
+pub mod depth;
 pub mod engine;
 pub mod eval;
 pub mod events;

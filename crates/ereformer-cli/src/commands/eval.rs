@@ -1,0 +1,131 @@
+//! `ereformer eval`: the reference's depth metrics (`shared/specs/evaluation.md`) for a
+//! prediction against ground truth, given as two `.npy` folders (paired by name, else by
+//! sorted order) or as two MCAP files with depth `sensor_msgs/Image` topics (paired by the
+//! nearest header stamp).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use ereformer_core::eval::inputs::{evaluate_mcaps, evaluate_npy_folders, McapPairing};
+use ereformer_core::eval::{EmptyMask, EvalConfig, Units};
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum UnitsArg {
+    /// Normalised log depth in [0, 1], as the reference's test.py saves it.
+    Normalized,
+    /// Metres.
+    Metres,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Predictions: a folder of .npy maps, or an .mcap file.
+    #[arg(long)]
+    pred: PathBuf,
+    /// Ground truth: a folder of .npy maps, or an .mcap file (e.g. MVSEC's depth topic).
+    #[arg(long)]
+    target: PathBuf,
+    /// Units of .npy maps (MCAP depth is always metres).
+    #[arg(long, value_enum, default_value = "normalized")]
+    units: UnitsArg,
+    /// Print the metrics as one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Clip distance D in metres.
+    #[arg(long, default_value_t = 80.0)]
+    clip_distance: f32,
+    /// Normalisation factor alpha of the log depth.
+    #[arg(long, default_value_t = 3.70378)]
+    reg_factor: f32,
+    /// Keep only the first rows of each map (the reference's --crop_ymax).
+    #[arg(long)]
+    crop_ymax: Option<usize>,
+    /// Leave a frame out of a group's average when the group's mask is empty (the reference
+    /// makes that group NaN instead).
+    #[arg(long)]
+    skip_empty: bool,
+    /// MCAP: largest stamp difference, in ms, for a prediction to pair with a target.
+    #[arg(long, default_value_t = 10.0)]
+    tolerance_ms: f64,
+    /// MCAP: prediction depth topic (default: the only depth image topic).
+    #[arg(long)]
+    pred_topic: Option<String>,
+    /// MCAP: ground-truth depth topic (default: the only depth image topic, else
+    /// /davis/left/depth_image_raw).
+    #[arg(long)]
+    target_topic: Option<String>,
+}
+
+fn is_mcap(path: &Path) -> bool {
+    path.is_file() && path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+}
+
+pub fn run(args: EvalArgs) -> Result<()> {
+    let config = EvalConfig {
+        clip_distance: args.clip_distance,
+        reg_factor: args.reg_factor,
+        units: match args.units {
+            UnitsArg::Normalized => Units::Normalized,
+            UnitsArg::Metres => Units::Metres,
+        },
+        crop_ymax: args.crop_ymax,
+        empty_mask: if args.skip_empty {
+            EmptyMask::Skip
+        } else {
+            EmptyMask::Nan
+        },
+    };
+    let metrics = match (is_mcap(&args.pred), is_mcap(&args.target)) {
+        (true, true) => {
+            if !(args.tolerance_ms >= 0.0 && args.tolerance_ms.is_finite()) {
+                bail!("--tolerance-ms must be a non-negative number, got {}", args.tolerance_ms);
+            }
+            let pairing = McapPairing {
+                pred_topic: args.pred_topic.clone(),
+                target_topic: args.target_topic.clone(),
+                tolerance_ns: (args.tolerance_ms * 1e6).round() as u64,
+            };
+            let out = evaluate_mcaps(&args.pred, &args.target, &pairing, config)
+                .with_context(|| {
+                    format!(
+                        "evaluating {} against {}",
+                        args.pred.display(),
+                        args.target.display()
+                    )
+                })?;
+            if !args.json {
+                println!(
+                    "paired {} of {} predictions ({}) with {} targets ({}) within {} ms",
+                    out.paired,
+                    out.pred_count,
+                    out.pred_topic,
+                    out.target_count,
+                    out.target_topic,
+                    args.tolerance_ms
+                );
+            }
+            out.metrics
+        }
+        (false, false) if args.pred.is_dir() && args.target.is_dir() => {
+            evaluate_npy_folders(&args.pred, &args.target, config).with_context(|| {
+                format!(
+                    "evaluating {} against {}",
+                    args.pred.display(),
+                    args.target.display()
+                )
+            })?
+        }
+        _ => bail!(
+            "--pred {} and --target {} must both be folders of .npy maps or both be .mcap files",
+            args.pred.display(),
+            args.target.display()
+        ),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&metrics)?);
+    } else {
+        print!("{metrics}");
+    }
+    Ok(())
+}

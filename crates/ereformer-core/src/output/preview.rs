@@ -1,0 +1,288 @@
+//! Colour-mapped previews: depth through matplotlib's *magma* (perceptually uniform, dark far,
+//! bright near), polarity events as the E2Depth/EReFormer frame representation shows them
+//! (white background, ON red, OFF blue), and [`side_by_side`] panels. Also the preview-folder
+//! writer (`NNNNNNNNNN.png`, 8-bit RGB, plus `timestamps.txt`).
+//!
+//! Depth is mapped by **inverse depth**, linear between `1/far_m` (0, darkest) and `1/near_m`
+//! (1, brightest): near structure gets most of the colour range, as in the reference's own
+//! inverse-depth display (`ImageDepthWriter`). No depth (NaN, ≤ 0) is black.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+use ndarray::{ArrayView2, ArrayView3};
+
+use super::atomic::PartialDir;
+use super::{
+    check_shapes, frame_file_name, DepthFrame, DepthWriter, OutputConfig, OutputError,
+    OutputFormat, Progress, Summary,
+};
+
+/// An 8-bit RGB image, rows top to bottom, `data.len() == 3·width·height`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    pub fn new(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![0; width * height * 3],
+        }
+    }
+
+    pub fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
+        let i = (y * self.width + x) * 3;
+        [self.data[i], self.data[i + 1], self.data[i + 2]]
+    }
+}
+
+/// The depth range a preview spans.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PreviewStyle {
+    /// Brightest, metres (default: the network's smallest depth, 1.97 m).
+    pub near_m: f32,
+    /// Darkest, metres (default: the clip distance, 80 m).
+    pub far_m: f32,
+}
+
+impl Default for PreviewStyle {
+    fn default() -> Self {
+        Self {
+            near_m: crate::depth::DepthNormalization::default().min_depth_m(),
+            far_m: 80.0,
+        }
+    }
+}
+
+/// matplotlib's magma, every 8th of its 256 entries (and the last), as (index, RGB); linear
+/// interpolation between them stays within 2 levels of the full table.
+const MAGMA: [(u8, [u8; 3]); 33] = [
+    (0, [0, 0, 4]),
+    (8, [3, 3, 18]),
+    (16, [10, 8, 34]),
+    (24, [19, 13, 52]),
+    (32, [29, 17, 71]),
+    (40, [41, 17, 90]),
+    (48, [54, 16, 107]),
+    (56, [68, 15, 118]),
+    (64, [81, 18, 124]),
+    (72, [93, 23, 127]),
+    (80, [106, 28, 129]),
+    (88, [118, 33, 129]),
+    (96, [131, 38, 129]),
+    (104, [144, 42, 129]),
+    (112, [156, 46, 127]),
+    (120, [170, 51, 125]),
+    (128, [183, 55, 121]),
+    (136, [196, 60, 117]),
+    (144, [208, 65, 111]),
+    (152, [220, 72, 105]),
+    (160, [231, 82, 99]),
+    (168, [239, 93, 94]),
+    (176, [245, 107, 92]),
+    (184, [249, 121, 93]),
+    (192, [252, 137, 97]),
+    (200, [253, 152, 105]),
+    (208, [254, 167, 114]),
+    (216, [254, 182, 124]),
+    (224, [254, 196, 136]),
+    (232, [254, 211, 149]),
+    (240, [253, 226, 163]),
+    (248, [252, 240, 178]),
+    (255, [252, 253, 191]),
+];
+
+/// magma at `v` in [0, 1] (clamped).
+pub fn magma(v: f32) -> [u8; 3] {
+    let x = v.clamp(0.0, 1.0) * 255.0;
+    let k = MAGMA
+        .partition_point(|(i, _)| (*i as f32) <= x)
+        .clamp(1, MAGMA.len() - 1);
+    let (i0, c0) = MAGMA[k - 1];
+    let (i1, c1) = MAGMA[k];
+    let f = ((x - i0 as f32) / (i1 as f32 - i0 as f32)).clamp(0.0, 1.0);
+    let mut out = [0u8; 3];
+    for ch in 0..3 {
+        out[ch] = (c0[ch] as f32 + f * (c1[ch] as f32 - c0[ch] as f32)).round() as u8;
+    }
+    out
+}
+
+/// Depth in metres to magma by inverse depth (see the module notes).
+pub fn colorize_depth(depth_m: ArrayView2<f32>, style: &PreviewStyle) -> RgbImage {
+    let (h, w) = depth_m.dim();
+    let mut img = RgbImage::new(w, h);
+    let (lo, hi) = (1.0 / style.far_m, 1.0 / style.near_m);
+    for (px, &d) in img.data.chunks_exact_mut(3).zip(depth_m.iter()) {
+        if d.is_nan() || d <= 0.0 {
+            continue;
+        }
+        let v = (1.0 / d - lo) / (hi - lo);
+        px.copy_from_slice(&magma(v));
+    }
+    img
+}
+
+/// Polarity counts `[2, H, W]` (channel 0 = ON) to white / red (ON) / blue (OFF); where both
+/// fired, the larger count wins.
+pub fn colorize_events(events: ArrayView3<f32>) -> RgbImage {
+    let (_, h, w) = events.dim();
+    let mut img = RgbImage::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let (on, off) = (events[[0, y, x]], events.get([1, y, x]).copied().unwrap_or(0.0));
+            let c = if on <= 0.0 && off <= 0.0 {
+                [255, 255, 255]
+            } else if on >= off {
+                [255, 0, 0]
+            } else {
+                [0, 0, 255]
+            };
+            let i = (y * w + x) * 3;
+            img.data[i..i + 3].copy_from_slice(&c);
+        }
+    }
+    img
+}
+
+/// Panels left to right, tops aligned; shorter panels are padded with black below.
+pub fn side_by_side(panels: &[RgbImage]) -> RgbImage {
+    let width = panels.iter().map(|p| p.width).sum();
+    let height = panels.iter().map(|p| p.height).max().unwrap_or(0);
+    let mut out = RgbImage::new(width, height);
+    let mut x0 = 0;
+    for p in panels {
+        for y in 0..p.height {
+            let src = &p.data[y * p.width * 3..(y + 1) * p.width * 3];
+            let at = (y * width + x0) * 3;
+            out.data[at..at + src.len()].copy_from_slice(src);
+        }
+        x0 += p.width;
+    }
+    out
+}
+
+/// The preview of a frame: its depth, or events | prediction | ground truth (those present).
+pub fn compose(frame: &DepthFrame, style: &PreviewStyle, side: bool) -> RgbImage {
+    let depth = colorize_depth(frame.depth_m.view(), style);
+    if !side {
+        return depth;
+    }
+    let mut panels = Vec::with_capacity(3);
+    if let Some(e) = &frame.events {
+        panels.push(colorize_events(e.view()));
+    }
+    panels.push(depth);
+    if let Some(g) = &frame.ground_truth_m {
+        panels.push(colorize_depth(g.view(), style));
+    }
+    side_by_side(&panels)
+}
+
+/// Writes an 8-bit RGB PNG (no time chunk, so identical images give identical files).
+pub fn write_png_rgb(path: &Path, img: &RgbImage) -> Result<(), OutputError> {
+    write_png(path, img.width, img.height, png::ColorType::Rgb, png::BitDepth::Eight, &img.data)
+}
+
+pub(crate) fn write_png(
+    path: &Path,
+    width: usize,
+    height: usize,
+    color: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> Result<(), OutputError> {
+    let png_err = |source| OutputError::Png {
+        path: path.to_owned(),
+        source,
+    };
+    let file = File::create(path).map_err(|source| OutputError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut enc = png::Encoder::new(BufWriter::new(file), width as u32, height as u32);
+    enc.set_color(color);
+    enc.set_depth(depth);
+    let mut w = enc.write_header().map_err(png_err)?;
+    w.write_image_data(data).map_err(png_err)?;
+    w.finish().map_err(png_err)
+}
+
+/// A folder of colour-mapped PNG previews.
+pub struct PreviewWriter {
+    dir: PartialDir,
+    config: OutputConfig,
+    progress: Progress,
+}
+
+impl PreviewWriter {
+    pub fn create(config: &OutputConfig) -> Result<Self, OutputError> {
+        Ok(Self {
+            dir: PartialDir::create(&config.path, config.force)?,
+            config: config.clone(),
+            progress: Progress::default(),
+        })
+    }
+}
+
+impl DepthWriter for PreviewWriter {
+    fn write(&mut self, frame: &DepthFrame) -> Result<(), OutputError> {
+        check_shapes(frame)?;
+        let img = compose(frame, &self.config.preview_style, self.config.side_by_side);
+        let path = self.dir.path().join(frame_file_name(frame.index, "png"));
+        write_png_rgb(&path, &img)?;
+        self.progress.record(frame);
+        Ok(())
+    }
+
+    fn finish(self) -> Result<Summary, OutputError> {
+        self.progress.write_timestamps(self.dir.path())?;
+        let path = self.dir.commit()?;
+        Ok(self.progress.summary(path, OutputFormat::Preview))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{Array2, Array3};
+
+    #[test]
+    fn magma_ends_and_near_is_bright() {
+        assert_eq!(magma(0.0), [0, 0, 4]);
+        assert_eq!(magma(1.0), [252, 253, 191]);
+        let style = PreviewStyle::default();
+        let d = Array2::from_shape_vec((1, 3), vec![2.0f32, 60.0, f32::NAN]).unwrap();
+        let img = colorize_depth(d.view(), &style);
+        let lum = |p: [u8; 3]| p.iter().map(|&c| c as u32).sum::<u32>();
+        assert!(lum(img.pixel(0, 0)) > lum(img.pixel(1, 0)));
+        assert_eq!(img.pixel(2, 0), [0, 0, 0]);
+    }
+
+    #[test]
+    fn panels_and_events() {
+        let mut ev = Array3::<f32>::zeros((2, 2, 2));
+        ev[[0, 0, 0]] = 2.0;
+        ev[[1, 0, 1]] = 1.0;
+        let e = colorize_events(ev.view());
+        assert_eq!(e.pixel(0, 0), [255, 0, 0]);
+        assert_eq!(e.pixel(1, 0), [0, 0, 255]);
+        assert_eq!(e.pixel(0, 1), [255, 255, 255]);
+        let tall = RgbImage {
+            width: 1,
+            height: 3,
+            data: vec![9; 9],
+        };
+        let s = side_by_side(&[e, tall]);
+        assert_eq!((s.width, s.height), (3, 3));
+        assert_eq!(s.pixel(2, 2), [9, 9, 9]);
+        assert_eq!(s.pixel(0, 2), [0, 0, 0]);
+        assert_eq!(s.pixel(1, 0), [0, 0, 255]);
+    }
+}

@@ -1,0 +1,158 @@
+//! Evaluation from MCAP: a prediction written by the MCAP depth writer against a ROS 1
+//! ground-truth file laid out like MVSEC (`/davis/left/depth_image_raw`, `32FC1` metres),
+//! paired by nearest stamp within the tolerance.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use ereformer_core::depth::DepthFrame;
+use ereformer_core::eval::inputs::{evaluate_mcaps, pair_by_stamp, McapPairing, MVSEC_DEPTH_TOPIC};
+use ereformer_core::eval::{EvalConfig, EvalError, Evaluator, Units};
+use ereformer_core::output::{create, DepthUnits, DepthWriter, OutputConfig, OutputFormat};
+use ndarray::Array2;
+
+const T0: u64 = 1_506_117_900_000_000_000;
+const PERIOD: u64 = 50_000_000;
+
+fn target(k: u64) -> Array2<f32> {
+    Array2::from_shape_fn((5, 7), |(y, x)| {
+        if (x * y + k as usize) % 5 == 0 {
+            f32::NAN
+        } else {
+            3.0 + 4.0 * y as f32 + x as f32 * 0.5 + k as f32
+        }
+    })
+}
+
+fn prediction(k: u64) -> Array2<f32> {
+    target(k).mapv(|d| if d.is_nan() { 20.0 } else { d * 1.07 + 0.3 })
+}
+
+/// ROS 1 `sensor_msgs/Image`, as rosbag → MCAP conversion writes MVSEC's depth.
+fn ros1_image(stamp_ns: u64, depth: &Array2<f32>) -> Vec<u8> {
+    let (h, w) = depth.dim();
+    let mut b = Vec::new();
+    b.extend_from_slice(&0u32.to_le_bytes());
+    b.extend_from_slice(&((stamp_ns / 1_000_000_000) as u32).to_le_bytes());
+    b.extend_from_slice(&((stamp_ns % 1_000_000_000) as u32).to_le_bytes());
+    let frame = b"left_cam";
+    b.extend_from_slice(&(frame.len() as u32).to_le_bytes());
+    b.extend_from_slice(frame);
+    b.extend_from_slice(&(h as u32).to_le_bytes());
+    b.extend_from_slice(&(w as u32).to_le_bytes());
+    b.extend_from_slice(&5u32.to_le_bytes());
+    b.extend_from_slice(b"32FC1");
+    b.push(0);
+    b.extend_from_slice(&((w * 4) as u32).to_le_bytes());
+    b.extend_from_slice(&((w * h * 4) as u32).to_le_bytes());
+    for v in depth.iter() {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    b
+}
+
+fn write_ground_truth(path: &Path, n: u64) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new().profile("ros1").create(file).unwrap();
+    let schema = w
+        .add_schema("sensor_msgs/Image", "ros1msg", b"Header header\nuint32 height\n")
+        .unwrap();
+    let ch = w
+        .add_channel(schema, MVSEC_DEPTH_TOPIC, "ros1", &BTreeMap::new())
+        .unwrap();
+    // A second, non-depth image topic that must be ignored.
+    let other = w
+        .add_channel(schema, "/davis/left/image_raw", "ros1", &BTreeMap::new())
+        .unwrap();
+    for k in 0..n {
+        let stamp = T0 + k * PERIOD;
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: k as u32,
+            log_time: stamp,
+            publish_time: stamp,
+        };
+        w.write_to_known_channel(&header, &ros1_image(stamp, &target(k)))
+            .unwrap();
+        let mut gray = ros1_image(stamp, &target(k));
+        // Turn the encoding into "mono8" so it is not a depth topic.
+        let at = gray.windows(5).position(|s| s == b"32FC1").unwrap();
+        gray.splice(at..at + 5, b"mono8".iter().copied());
+        let header = mcap::records::MessageHeader {
+            channel_id: other,
+            ..header
+        };
+        w.write_to_known_channel(&header, &gray).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn prediction_mcap_against_mvsec_like_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.mcap");
+    write_ground_truth(&gt, 6);
+
+    // Predictions 3 ms late, frame 2 missing, plus one 20 ms off (beyond tolerance).
+    let pred = dir.path().join("pred.mcap");
+    let mut config = OutputConfig::new(&pred, OutputFormat::Mcap);
+    config.topic = "/davis/left/depth".into();
+    config.preview = true; // an rgb8 topic that must not count as depth
+    let mut w = create(&config).unwrap();
+    let mut expected = Evaluator::new(EvalConfig {
+        units: Units::Metres,
+        ..EvalConfig::default()
+    });
+    for (i, k) in [0u64, 1, 3, 4, 5].into_iter().enumerate() {
+        let offset = if k == 5 { 20_000_000 } else { 3_000_000 };
+        let frame = DepthFrame::new(i as u64, T0 + k * PERIOD + offset, prediction(k));
+        w.write(&frame).unwrap();
+        if k != 5 {
+            expected
+                .add_frame(prediction(k).view(), target(k).view())
+                .unwrap();
+        }
+    }
+    w.finish().unwrap();
+
+    let out = evaluate_mcaps(&pred, &gt, &McapPairing::default(), EvalConfig::default()).unwrap();
+    assert_eq!(out.pred_topic, "/davis/left/depth");
+    assert_eq!(out.target_topic, MVSEC_DEPTH_TOPIC);
+    assert_eq!((out.pred_count, out.target_count, out.paired), (5, 6, 4));
+    let want = expected.finish();
+    assert_eq!(out.metrics, want);
+
+    // A tighter tolerance pairs nothing.
+    let tight = McapPairing {
+        tolerance_ns: 1_000_000,
+        ..McapPairing::default()
+    };
+    let err = evaluate_mcaps(&pred, &gt, &tight, EvalConfig::default()).unwrap_err();
+    assert!(matches!(err, EvalError::NoPairs { .. }), "{err}");
+
+    // Millimetre predictions decode back to metres (to the millimetre).
+    let pred_mm = dir.path().join("pred_mm.mcap");
+    let mut config = OutputConfig::new(&pred_mm, OutputFormat::Mcap);
+    config.units = Some(DepthUnits::Millimetres);
+    let mut w = create(&config).unwrap();
+    w.write(&DepthFrame::new(0, T0, prediction(0))).unwrap();
+    w.finish().unwrap();
+    let out = evaluate_mcaps(&pred_mm, &gt, &McapPairing::default(), EvalConfig::default()).unwrap();
+    assert_eq!(out.paired, 1);
+    assert!(out.metrics.get("abs_rel_diff").unwrap() > 0.05);
+}
+
+#[test]
+fn topic_errors_name_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.mcap");
+    write_ground_truth(&gt, 2);
+    let pairing = McapPairing {
+        target_topic: Some("/nope".into()),
+        ..McapPairing::default()
+    };
+    let err = evaluate_mcaps(&gt, &gt, &pairing, EvalConfig::default()).unwrap_err();
+    let msg = err.to_string();
+    assert!(msg.contains("gt.mcap") && msg.contains("/nope"), "{msg}");
+    assert_eq!(pair_by_stamp(&[5], &[5], 0), vec![(0, 0)]);
+}
