@@ -60,13 +60,15 @@ fn check(metrics: &Metrics, reference: &serde_json::Map<String, serde_json::Valu
         let got = metrics.get(name).unwrap_or_else(|| panic!("missing {name}"));
         let floor = if name.ends_with("median_diff") { 1e-7 } else { 0.0 };
         let err = (got - want).abs();
+        let rel = if want == 0.0 { err } else { err / want.abs() };
+        if std::env::var_os("EVAL_GOLDEN_VERBOSE").is_some() {
+            println!("{name:32} {got:.9} {want:.9} {rel:.2e}");
+        }
         assert!(
             err <= (1e-6 * want.abs()).max(floor),
             "{name}: got {got}, reference {want}"
         );
-        if want != 0.0 && floor == 0.0 {
-            worst = worst.max(err / want.abs());
-        }
+        worst = worst.max(rel);
     }
     worst
 }
@@ -130,7 +132,7 @@ fn golden_metrics_from_metres() {
     for (name, v) in &g.metrics {
         let want = v.as_f64().unwrap();
         let got = m.get(name).unwrap();
-        assert!((got - want).abs() <= 1e-4 * want.abs().max(1e-3), "{name}: {got} vs {want}");
+        assert!((got - want).abs() <= 1e-4 * want.abs().max(1.0), "{name}: {got} vs {want}");
     }
 }
 

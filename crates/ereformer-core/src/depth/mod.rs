@@ -41,9 +41,10 @@ impl Default for DepthNormalization {
 
 impl DepthNormalization {
     /// Normalised log depth `n` to metres, `D · exp(α · (n − 1))`, every step in f32 as the
-    /// reference evaluation does it (no clamp, no eps), so `n = 0` gives 1.97042 m.
+    /// reference evaluation does it (no clamp, no eps), so `n = 0` gives 1.97042 m. The `exp`
+    /// is numpy's ([`numpy_expf`]), so metres are bit-identical to the reference's.
     pub fn to_metres(&self, n: f32) -> f32 {
-        (self.reg_factor * (n - 1.0)).exp() * self.clip_distance
+        numpy_expf(self.reg_factor * (n - 1.0)) * self.clip_distance
     }
 
     /// Metres to normalised log depth, `clamp(1 + ln(clamp(d, 0, D)/D + eps)/α, 0, 1)` in f32.
@@ -63,6 +64,54 @@ impl DepthNormalization {
     pub fn min_depth_threshold_m(&self) -> f64 {
         (-(self.reg_factor as f64)).exp() * self.clip_distance as f64
     }
+}
+
+/// `exp` in f32 exactly as numpy's SIMD loops compute it (AVX2/AVX512F and the universal
+/// intrinsics kernel, `npyv_exp_FLOAT_kernel`: Cody-Waite reduction by ln 2 with fused
+/// multiply-adds, a (5,2) rational approximation, scaling by 2^k). numpy's float32 `exp` is
+/// not correctly rounded (it differs from libm in about 40 % of the golden's pixels), and one
+/// ulp moves a median: the reference's `median_diff` keys are only reproduced to their 1e-7
+/// tolerance with numpy's own rounding.
+#[allow(clippy::excessive_precision)]
+pub fn numpy_expf(x: f32) -> f32 {
+    // numpy's constants (`npy_math_internal`/`simd` headers), as written there.
+    const XMAX: f32 = 88.72283935546875;
+    const XMIN: f32 = -103.97208404541015625;
+    const LOG2E: f32 = std::f32::consts::LOG2_E; // NPY_LOG2Ef = 0x1.715476p+0
+    const C1: f32 = -6.93145752e-1;
+    const C2: f32 = -1.42860677e-6;
+    const P: [f32; 6] = [
+        9.999999999980870924916e-01,
+        7.257664613233124478488e-01,
+        2.473615434895520810817e-01,
+        5.114512081637298353406e-02,
+        6.757896990527504603057e-03,
+        5.082762527590693718096e-04,
+    ];
+    const Q: [f32; 3] = [
+        1.000000000000000000000e+00,
+        -2.742335390411667452936e-01,
+        2.159509375685829852307e-02,
+    ];
+    if x.is_nan() {
+        return x;
+    }
+    if x >= XMAX {
+        return f32::INFINITY;
+    }
+    if x <= XMIN {
+        return 0.0;
+    }
+    let k = (x * LOG2E).round_ties_even();
+    let y = k.mul_add(C2, k.mul_add(C1, x));
+    let num = [P[3], P[2], P[1], P[0]]
+        .iter()
+        .fold(P[5].mul_add(y, P[4]), |acc, &p| acc.mul_add(y, p));
+    let den = Q[2].mul_add(y, Q[1]).mul_add(y, Q[0]);
+    // 2^k is exact; split so that k below -126 (subnormal results) does not overflow a shift.
+    let k = k as i32;
+    let (k1, k2) = (k / 2, k - k / 2);
+    (num / den) * 2f32.powi(k1) * 2f32.powi(k2)
 }
 
 /// A whole map of normalised log depth to metres (see [`DepthNormalization::to_metres`]).
@@ -138,12 +187,80 @@ impl DepthFrame {
 mod tests {
     use super::*;
 
+    /// (input bits, numpy output bits); 24 of these differ from the correctly rounded exp.
+    const NUMPY_EXP: [(u32, u32); 48] = [
+        (0xbff245c8, 0x3e1a45a2),
+        (0xc00306bd, 0x3e042eca),
+        (0xc04152a8, 0x3d47c184),
+        (0xc0735196, 0x3cb6ebfa),
+        (0xbe0ec180, 0x3f5eafe2),
+        (0xbf139e90, 0x3f0fd10f),
+        (0xc052ac6f, 0x3d18523c),
+        (0xc072dab0, 0x3cb8410b),
+        (0xbf7f35c8, 0x3ebcefb5),
+        (0xbf9fa85e, 0x3e931552),
+        (0xc05e7870, 0x3cfd5c39),
+        (0xbfd8be3e, 0x3e3c530c),
+        (0xbf8bdcda, 0x3eabaebe),
+        (0xc053e451, 0x3d1572f8),
+        (0xbf839474, 0x3eb728cd),
+        (0xbfd1828c, 0x3e4745de),
+        (0xc024d1fa, 0x3d9be9ed),
+        (0xc00cb22c, 0x3de34b41),
+        (0xbeaf9810, 0x3f35acd9),
+        (0xbde1c3a0, 0x3f654783),
+        (0xc05d9732, 0x3d006f08),
+        (0xc040e63c, 0x3d49150b),
+        (0xc0567f9c, 0x3d0f7c0c),
+        (0xc009c3c2, 0x3dedf24f),
+        (0xc0514a99, 0x3d1ba588),
+        (0xbfa8d298, 0x3e88eb8e),
+        (0xbfe7c5aa, 0x3e277615),
+        (0xc049d676, 0x3d2edf1c),
+        (0xbefdc8c8, 0x3f1bf1fc),
+        (0xbf9b3c5a, 0x3e9840d5),
+        (0xbefed060, 0x3f1ba1c7),
+        (0xbfe830e0, 0x3e26ea0d),
+        (0xc07a1682, 0x3ca48ff7),
+        (0xbf094238, 0x3f15c1ac),
+        (0xbfc4416a, 0x3e5d038d),
+        (0xbfce64d2, 0x3e4c2f05),
+        (0xc0676425, 0x3cdc6562),
+        (0xbf505690, 0x3ee2e614),
+        (0xc00093fd, 0x3e095653),
+        (0xbf864dee, 0x3eb34d4f),
+        (0xc06d0abb, 0x3cc9c561),
+        (0x00000000, 0x3f800000),
+        (0xbf800000, 0x3ebc5ab1),
+        (0xbf000000, 0x3f1b4598),
+        (0x40200000, 0x4142eb7e),
+        (0xc0e80000, 0x3a3a2aff),
+        (0xc2b00000, 0x0041edc4),
+        (0x42700000, 0x6abcede4),
+    ];
+
     #[test]
     fn zero_maps_above_the_f64_threshold() {
         // The reference quirk of evaluation.md §2: n = 0 is a valid target.
         let norm = DepthNormalization::default();
         assert!(norm.min_depth_m() as f64 > norm.min_depth_threshold_m());
         assert!((norm.min_depth_m() - 1.97042).abs() < 1e-5);
+    }
+
+    #[test]
+    fn numpy_expf_matches_numpy() {
+        // Values from numpy 2.4 (AVX512F) `np.exp(np.float32(x))`, as bits.
+        for (x, bits) in NUMPY_EXP {
+            let got = numpy_expf(f32::from_bits(x));
+            assert_eq!(got.to_bits(), bits, "exp({})", f32::from_bits(x));
+        }
+        assert!(numpy_expf(f32::NAN).is_nan());
+        assert_eq!(numpy_expf(100.0), f32::INFINITY);
+        assert_eq!(numpy_expf(-200.0), 0.0);
+        for x in [-20.0f32, -3.7, -1.0, -1e-3, 0.0, 0.5, 3.0, 40.0] {
+            let rel = (numpy_expf(x) as f64 - (x as f64).exp()).abs() / (x as f64).exp();
+            assert!(rel < 3e-7, "{x}: {rel}");
+        }
     }
 
     #[test]

@@ -109,8 +109,7 @@ impl GroupMetrics {
         }
         let mean_log2 = s[3] / n;
         let mean_log = s[4] / n;
-        let median_t = median(t);
-        let median_p = median(p);
+        let (median_t, median_p) = (median(t), median(p));
         GroupMetrics([
             s[0] / n,
             s[1] / n,
@@ -118,11 +117,13 @@ impl GroupMetrics {
             mean_log2.sqrt(),
             mean_log2 - mean_log * mean_log,
             s[5] / n,
-            median_t,
+            median_t as f64,
             s[6] / n,
-            median_p,
+            median_p as f64,
             s[7] / n,
-            (median_t - median_p).abs(),
+            // In f32 like numpy: both medians are f32 and their difference is the only
+            // rounding that matters for this small value (see `median`).
+            (median_t - median_p).abs() as f64,
             below[0] as f64 / n,
             below[1] as f64 / n,
             below[2] as f64 / n,
@@ -130,16 +131,20 @@ impl GroupMetrics {
     }
 }
 
-/// numpy's median: the middle value, or the mean of the two middle values.
-fn median(v: &[f32]) -> f64 {
+/// numpy's median of f32 values: the middle value, or the mean of the two middle values
+/// computed in f32 (`np.mean` of an f32 pair). Kept in f32 because `median_diff` is a small
+/// difference of two such medians: f64 medians put it 9e-8 away from the reference on the
+/// golden, at the edge of the 1e-7 floor.
+fn median(v: &[f32]) -> f32 {
     let mut v = v.to_vec();
     let mid = v.len() / 2;
+    let odd = v.len() % 2 == 1;
     let (lower, &mut upper, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
-    if v.len() % 2 == 1 {
-        upper as f64
+    if odd {
+        upper
     } else {
         let below = lower.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        (below as f64 + upper as f64) / 2.0
+        (below + upper) / 2.0
     }
 }
 

@@ -27,7 +27,8 @@ pub use metrics::{GroupMetrics, Metric, Metrics, CUTOFFS_M};
 
 use std::path::PathBuf;
 
-use crate::depth::{DepthError, DepthNormalization};
+use crate::depth::image_msg::DepthError;
+use crate::depth::DepthNormalization;
 
 /// What the maps handed to [`Evaluator::add_frame`] hold.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -48,21 +48,8 @@ impl McapDepthWriter {
             // Single-threaded zstd: one code path, and the output cannot depend on the machine.
             .compression_threads(0);
         let mut writer = options.create(BufWriter::new(file)).map_err(err)?;
-        let schema = writer
-            .add_schema(IMAGE_SCHEMA_NAME, "ros2msg", IMAGE_ROS2MSG.as_bytes())
-            .map_err(err)?;
-        let depth_channel = writer
-            .add_channel(schema, &config.topic, "cdr", &BTreeMap::new())
-            .map_err(err)?;
-        let preview_channel = if config.preview {
-            Some(
-                writer
-                    .add_channel(schema, &config.preview_topic(), "cdr", &BTreeMap::new())
-                    .map_err(err)?,
-            )
-        } else {
-            None
-        };
+        // Metadata first: written after add_schema it would close a chunk holding only the
+        // schema and channels, a chunk without messages.
         let n = config.normalization;
         let meta: BTreeMap<String, String> = [
             ("topic", config.topic.clone()),
@@ -86,6 +73,21 @@ impl McapDepthWriter {
                 metadata: meta,
             })
             .map_err(err)?;
+        let schema = writer
+            .add_schema(IMAGE_SCHEMA_NAME, "ros2msg", IMAGE_ROS2MSG.as_bytes())
+            .map_err(err)?;
+        let depth_channel = writer
+            .add_channel(schema, &config.topic, "cdr", &BTreeMap::new())
+            .map_err(err)?;
+        let preview_channel = if config.preview {
+            Some(
+                writer
+                    .add_channel(schema, &config.preview_topic(), "cdr", &BTreeMap::new())
+                    .map_err(err)?,
+            )
+        } else {
+            None
+        };
         Ok(Self {
             writer,
             partial,
