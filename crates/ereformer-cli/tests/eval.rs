@@ -57,7 +57,11 @@ fn golden_metrics_through_the_cli() {
     let (p, t) = (pd.to_str().unwrap(), td.to_str().unwrap());
 
     let out = ereformer(&["eval", "--pred", p, "--target", t, "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(got["frames"], 3);
     let got = got.as_object().unwrap();
@@ -65,14 +69,24 @@ fn golden_metrics_through_the_cli() {
     for (name, want) in reference.as_object().unwrap() {
         let key = name.strip_prefix('_').unwrap();
         let (g, w) = (got[key].as_f64().unwrap(), want.as_f64().unwrap());
-        let floor = if key.ends_with("median_diff") { 1e-7 } else { 0.0 };
-        assert!((g - w).abs() <= (1e-6 * w.abs()).max(floor), "{key}: {g} vs {w}");
+        let floor = if key.ends_with("median_diff") {
+            1e-7
+        } else {
+            0.0
+        };
+        assert!(
+            (g - w).abs() <= (1e-6 * w.abs()).max(floor),
+            "{key}: {g} vs {w}"
+        );
     }
 
     let table = ereformer(&["eval", "--pred", p, "--target", t]);
     assert!(table.status.success());
     let text = String::from_utf8(table.stdout).unwrap();
-    assert!(text.contains("abs_rel_diff") && text.contains("< 10 m"), "{text}");
+    assert!(
+        text.contains("abs_rel_diff") && text.contains("< 10 m"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -85,7 +99,10 @@ fn bad_inputs_fail_with_a_message() {
     let out = ereformer(&["eval", "--pred", p, "--target", t]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("0000000000.npy") && err.contains("shape"), "{err}");
+    assert!(
+        err.contains("0000000000.npy") && err.contains("shape"),
+        "{err}"
+    );
 
     let missing = dir.path().join("missing");
     let out = ereformer(&["eval", "--pred", p, "--target", missing.to_str().unwrap()]);

@@ -57,8 +57,14 @@ fn check(metrics: &Metrics, reference: &serde_json::Map<String, serde_json::Valu
     let mut worst = 0.0f64;
     for (name, value) in reference {
         let want = value.as_f64().unwrap();
-        let got = metrics.get(name).unwrap_or_else(|| panic!("missing {name}"));
-        let floor = if name.ends_with("median_diff") { 1e-7 } else { 0.0 };
+        let got = metrics
+            .get(name)
+            .unwrap_or_else(|| panic!("missing {name}"));
+        let floor = if name.ends_with("median_diff") {
+            1e-7
+        } else {
+            0.0
+        };
         let err = (got - want).abs();
         let rel = if want == 0.0 { err } else { err / want.abs() };
         if std::env::var_os("EVAL_GOLDEN_VERBOSE").is_some() {
@@ -101,7 +107,11 @@ fn golden_metrics_from_npy_folders_as_test_py_writes_them() {
     for i in 0..3 {
         let name = format!("{i:010}.npy");
         // [1, H, W] float32, as test.py saves; the prediction also as float64 [H, W].
-        let t = g.target.index_axis(Axis(0), i).insert_axis(Axis(0)).to_owned();
+        let t = g
+            .target
+            .index_axis(Axis(0), i)
+            .insert_axis(Axis(0))
+            .to_owned();
         t.write_npy(std::fs::File::create(td.join(&name)).unwrap())
             .unwrap();
         let p = g.pred.index_axis(Axis(0), i).mapv(|v| v as f64);
@@ -111,7 +121,10 @@ fn golden_metrics_from_npy_folders_as_test_py_writes_them() {
     std::fs::write(pd.join("timestamps.txt"), "ignored").unwrap();
     let m = evaluate_npy_folders(&pd, &td, EvalConfig::default()).unwrap();
     check(&m, &g.metrics);
-    assert_eq!(read_npy_map(&td.join("0000000001.npy")).unwrap().dim(), (64, 96));
+    assert_eq!(
+        read_npy_map(&td.join("0000000001.npy")).unwrap().dim(),
+        (64, 96)
+    );
 }
 
 #[test]
@@ -132,7 +145,10 @@ fn golden_metrics_from_metres() {
     for (name, v) in &g.metrics {
         let want = v.as_f64().unwrap();
         let got = m.get(name).unwrap();
-        assert!((got - want).abs() <= 1e-4 * want.abs().max(1.0), "{name}: {got} vs {want}");
+        assert!(
+            (got - want).abs() <= 1e-4 * want.abs().max(1.0),
+            "{name}: {got} vs {want}"
+        );
     }
 }
 
@@ -144,19 +160,33 @@ fn mismatched_folders_are_errors() {
     std::fs::create_dir_all(&td).unwrap();
     let a = ndarray::Array2::<f32>::from_elem((4, 5), 0.5);
     let b = ndarray::Array2::<f32>::from_elem((5, 4), 0.5);
-    a.write_npy(std::fs::File::create(pd.join("a.npy")).unwrap()).unwrap();
-    b.write_npy(std::fs::File::create(td.join("a.npy")).unwrap()).unwrap();
+    a.write_npy(std::fs::File::create(pd.join("a.npy")).unwrap())
+        .unwrap();
+    b.write_npy(std::fs::File::create(td.join("a.npy")).unwrap())
+        .unwrap();
     let err = evaluate_npy_folders(&pd, &td, EvalConfig::default()).unwrap_err();
     let msg = err.to_string();
     assert!(msg.contains("[4, 5]") || msg.contains("(4, 5)"), "{msg}");
     assert!(msg.contains("(5, 4)") || msg.contains("[5, 4]"), "{msg}");
 
     // Different names and counts: nothing to pair.
-    b.write_npy(std::fs::File::create(td.join("b.npy")).unwrap()).unwrap();
+    b.write_npy(std::fs::File::create(td.join("b.npy")).unwrap())
+        .unwrap();
     std::fs::remove_file(td.join("a.npy")).unwrap();
-    b.write_npy(std::fs::File::create(td.join("c.npy")).unwrap()).unwrap();
+    b.write_npy(std::fs::File::create(td.join("c.npy")).unwrap())
+        .unwrap();
     let err = evaluate_npy_folders(&pd, &td, EvalConfig::default()).unwrap_err();
-    assert!(matches!(err, EvalError::CountMismatch { pred_count: 1, target_count: 2, .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            EvalError::CountMismatch {
+                pred_count: 1,
+                target_count: 2,
+                ..
+            }
+        ),
+        "{err}"
+    );
 
     // Wrong rank.
     ndarray::Array3::<f32>::zeros((2, 4, 5))
@@ -166,5 +196,8 @@ fn mismatched_folders_are_errors() {
     assert!(matches!(err, EvalError::NpyShape { .. }), "{err}");
     // Not npy at all.
     std::fs::write(pd.join("a.npy"), b"garbage").unwrap();
-    assert!(matches!(read_npy_map(&pd.join("a.npy")), Err(EvalError::Npy { .. })));
+    assert!(matches!(
+        read_npy_map(&pd.join("a.npy")),
+        Err(EvalError::Npy { .. })
+    ));
 }

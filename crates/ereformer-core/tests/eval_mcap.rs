@@ -53,9 +53,16 @@ fn ros1_image(stamp_ns: u64, depth: &Array2<f32>) -> Vec<u8> {
 
 fn write_ground_truth(path: &Path, n: u64) {
     let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    let mut w = mcap::WriteOptions::new().profile("ros1").create(file).unwrap();
+    let mut w = mcap::WriteOptions::new()
+        .profile("ros1")
+        .create(file)
+        .unwrap();
     let schema = w
-        .add_schema("sensor_msgs/Image", "ros1msg", b"Header header\nuint32 height\n")
+        .add_schema(
+            "sensor_msgs/Image",
+            "ros1msg",
+            b"Header header\nuint32 height\n",
+        )
         .unwrap();
     let ch = w
         .add_channel(schema, MVSEC_DEPTH_TOPIC, "ros1", &BTreeMap::new())
@@ -137,7 +144,13 @@ fn prediction_mcap_against_mvsec_like_ground_truth() {
     let mut w = create(&config).unwrap();
     w.write(&DepthFrame::new(0, T0, prediction(0))).unwrap();
     w.finish().unwrap();
-    let out = evaluate_mcaps(&pred_mm, &gt, &McapPairing::default(), EvalConfig::default()).unwrap();
+    let out = evaluate_mcaps(
+        &pred_mm,
+        &gt,
+        &McapPairing::default(),
+        EvalConfig::default(),
+    )
+    .unwrap();
     assert_eq!(out.paired, 1);
     assert!(out.metrics.get("abs_rel_diff").unwrap() > 0.05);
 }

@@ -8,8 +8,7 @@ use ereformer_core::depth::image_msg::{decode_cdr, IMAGE_ROS2MSG, IMAGE_SCHEMA_N
 use ereformer_core::depth::{DepthFrame, DepthNormalization};
 use ereformer_core::eval::inputs::read_npy_map;
 use ereformer_core::output::{
-    create, metres_to_millimetres, DepthUnits, DepthWriter, OutputConfig, OutputError,
-    OutputFormat,
+    create, metres_to_millimetres, DepthUnits, DepthWriter, OutputConfig, OutputError, OutputFormat,
 };
 use ndarray::{Array2, Array3};
 use ndarray_npy::ReadNpyExt;
@@ -73,7 +72,9 @@ fn mcap_round_trip_with_preview() {
 
     let bytes = std::fs::read(&path).unwrap();
     // Summary with chunk indexes and statistics, so viewers can seek.
-    let s = mcap::Summary::read(&bytes).unwrap().expect("summary section");
+    let s = mcap::Summary::read(&bytes)
+        .unwrap()
+        .expect("summary section");
     let stats = s.stats.as_ref().unwrap();
     assert_eq!(stats.message_count, 10);
     assert!(!s.chunk_indexes.is_empty());
@@ -107,7 +108,10 @@ fn mcap_round_trip_with_preview() {
             assert_eq!((img.height, img.width, img.step), (6, 8, 32));
             assert_eq!(img.encoding, "32FC1");
             let d = img.depth_metres().unwrap();
-            assert!(d.iter().zip(f.depth_m.iter()).all(|(a, b)| same_bits(*a, *b)));
+            assert!(d
+                .iter()
+                .zip(f.depth_m.iter())
+                .all(|(a, b)| same_bits(*a, *b)));
         } else {
             assert_eq!(msg.channel.topic, "/dvxplorer/depth/preview");
             assert_eq!(img.encoding, "rgb8");
@@ -137,7 +141,10 @@ fn mcap_millimetres() {
         assert_eq!(img.encoding, "16UC1");
         assert_eq!(img.step, 16);
         for (px, d) in img.data.chunks_exact(2).zip(f.depth_m.iter()) {
-            assert_eq!(u16::from_le_bytes([px[0], px[1]]), metres_to_millimetres(*d));
+            assert_eq!(
+                u16::from_le_bytes([px[0], px[1]]),
+                metres_to_millimetres(*d)
+            );
         }
     }
 }
@@ -155,7 +162,10 @@ fn npy_folder_round_trip() {
     for f in &input {
         let file = std::fs::File::open(out.join(format!("{:010}.npy", f.index))).unwrap();
         let back = Array2::<f32>::read_npy(file).unwrap();
-        assert!(back.iter().zip(f.depth_m.iter()).all(|(a, b)| same_bits(*a, *b)));
+        assert!(back
+            .iter()
+            .zip(f.depth_m.iter())
+            .all(|(a, b)| same_bits(*a, *b)));
     }
     let ts = std::fs::read_to_string(out.join("timestamps.txt")).unwrap();
     let lines: Vec<&str> = ts.lines().collect();
@@ -189,7 +199,9 @@ fn png16_round_trip() {
     write_all(&OutputConfig::new(&out, OutputFormat::Png16), &input);
     for f in &input {
         let file = std::fs::File::open(out.join(format!("{:010}.png", f.index))).unwrap();
-        let mut reader = png::Decoder::new(std::io::BufReader::new(file)).read_info().unwrap();
+        let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+            .read_info()
+            .unwrap();
         let mut buf = vec![0; reader.output_buffer_size().unwrap()];
         let info = reader.next_frame(&mut buf).unwrap();
         assert_eq!((info.width, info.height), (8, 6));
@@ -204,7 +216,9 @@ fn png16_round_trip() {
         }
     }
     let first = std::fs::File::open(out.join("0000000000.png")).unwrap();
-    let mut r = png::Decoder::new(std::io::BufReader::new(first)).read_info().unwrap();
+    let mut r = png::Decoder::new(std::io::BufReader::new(first))
+        .read_info()
+        .unwrap();
     let mut buf = vec![0; r.output_buffer_size().unwrap()];
     r.next_frame(&mut buf).unwrap();
     assert_eq!(u16::from_be_bytes([buf[2], buf[3]]), 65535);
@@ -219,7 +233,9 @@ fn preview_folder_side_by_side() {
     config.side_by_side = true;
     write_all(&config, &frames());
     let file = std::fs::File::open(out.join("0000000003.png")).unwrap();
-    let mut r = png::Decoder::new(std::io::BufReader::new(file)).read_info().unwrap();
+    let mut r = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .unwrap();
     let mut buf = vec![0; r.output_buffer_size().unwrap()];
     let info = r.next_frame(&mut buf).unwrap();
     // events | prediction | ground truth
@@ -245,7 +261,11 @@ fn unfinished_or_failed_writers_leave_nothing() {
         bad.ground_truth_m = Some(Array2::zeros((2, 2)));
         assert!(matches!(w.write(&bad), Err(OutputError::Shape { .. })));
         drop(w);
-        assert!(listing(dir.path()).is_empty(), "{format:?}: {:?}", listing(dir.path()));
+        assert!(
+            listing(dir.path()).is_empty(),
+            "{format:?}: {:?}",
+            listing(dir.path())
+        );
     }
 }
 

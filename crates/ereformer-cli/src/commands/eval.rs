@@ -58,7 +58,10 @@ pub struct EvalArgs {
 }
 
 fn is_mcap(path: &Path) -> bool {
-    path.is_file() && path.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+    path.is_file()
+        && path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -76,18 +79,26 @@ pub fn run(args: EvalArgs) -> Result<()> {
             EmptyMask::Nan
         },
     };
+    for (flag, path) in [("--pred", &args.pred), ("--target", &args.target)] {
+        if !path.exists() {
+            bail!("{flag} {}: no such file or folder", path.display());
+        }
+    }
     let metrics = match (is_mcap(&args.pred), is_mcap(&args.target)) {
         (true, true) => {
             if !(args.tolerance_ms >= 0.0 && args.tolerance_ms.is_finite()) {
-                bail!("--tolerance-ms must be a non-negative number, got {}", args.tolerance_ms);
+                bail!(
+                    "--tolerance-ms must be a non-negative number, got {}",
+                    args.tolerance_ms
+                );
             }
             let pairing = McapPairing {
                 pred_topic: args.pred_topic.clone(),
                 target_topic: args.target_topic.clone(),
                 tolerance_ns: (args.tolerance_ms * 1e6).round() as u64,
             };
-            let out = evaluate_mcaps(&args.pred, &args.target, &pairing, config)
-                .with_context(|| {
+            let out =
+                evaluate_mcaps(&args.pred, &args.target, &pairing, config).with_context(|| {
                     format!(
                         "evaluating {} against {}",
                         args.pred.display(),

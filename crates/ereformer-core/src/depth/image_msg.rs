@@ -142,14 +142,16 @@ impl<'a> Cursor<'a> {
             let rel = self.pos - self.origin;
             self.pos += (align - rel % align) % align;
         }
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.buf.len()).ok_or(
-            DepthError::Truncated {
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.buf.len())
+            .ok_or(DepthError::Truncated {
                 encoding: self.encoding,
                 field,
                 len: self.buf.len(),
                 need: (self.pos + n).saturating_sub(self.buf.len()),
-            },
-        )?;
+            })?;
         let bytes = &self.buf[self.pos.min(self.buf.len())..end];
         self.pos = end;
         Ok(bytes)

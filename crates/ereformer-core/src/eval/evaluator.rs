@@ -73,7 +73,11 @@ impl Evaluator {
                 target: target.dim(),
             });
         }
-        let rows = self.config.crop_ymax.unwrap_or(usize::MAX).min(pred.nrows());
+        let rows = self
+            .config
+            .crop_ymax
+            .unwrap_or(usize::MAX)
+            .min(pred.nrows());
         let (pred, target) = (pred.slice(s![..rows, ..]), target.slice(s![..rows, ..]));
 
         let max_depth = self.config.clip_distance;

@@ -130,10 +130,7 @@ pub fn evaluate_npy_folders(
             .map_err(|e| match e {
                 EvalError::ShapeMismatch { pred, target, .. } => EvalError::Npy {
                     path: p.clone(),
-                    reason: format!(
-                        "shape {pred:?} differs from {} {target:?}",
-                        t.display()
-                    ),
+                    reason: format!("shape {pred:?} differs from {} {target:?}", t.display()),
                 },
                 other => other,
             })?;
@@ -199,13 +196,12 @@ impl McapStream {
             };
             let (opcode, data) = match event {
                 LinearReadEvent::ReadRequest(need) => {
-                    let n = self
-                        .file
-                        .read(self.reader.insert(need))
-                        .map_err(|source| EvalError::Io {
+                    let n = self.file.read(self.reader.insert(need)).map_err(|source| {
+                        EvalError::Io {
                             path: self.path.clone(),
                             source,
-                        })?;
+                        }
+                    })?;
                     self.reader.notify_read(n);
                     continue;
                 }
@@ -295,9 +291,7 @@ pub const MVSEC_DEPTH_TOPIC: &str = "/davis/left/depth_image_raw";
 pub fn scan_depth_topic(path: &Path, topic: Option<&str>) -> Result<DepthTopic, EvalError> {
     let mut stream = McapStream::open(path)?;
     let mut found: BTreeMap<String, Vec<u64>> = BTreeMap::new();
-    let want = |c: &ChannelInfo| {
-        is_image_schema(&c.schema) && topic.is_none_or(|t| t == c.topic)
-    };
+    let want = |c: &ChannelInfo| is_image_schema(&c.schema) && topic.is_none_or(|t| t == c.topic);
     while let Some(msg) = stream.next(&want)? {
         let img = decode_image(path, &msg.channel, &msg.data)?;
         let depth_encoding = matches!(img.encoding.as_str(), "32FC1" | "16UC1" | "mono16");
@@ -425,10 +419,12 @@ pub fn evaluate_mcaps(
     let want_target = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == target_topic;
     for &(i, j) in &pairs {
         let pred_depth = loop {
-            let msg = pred_stream.next(&want_pred)?.ok_or_else(|| EvalError::Mcap {
-                path: pred_path.to_owned(),
-                reason: "file changed while reading".into(),
-            })?;
+            let msg = pred_stream
+                .next(&want_pred)?
+                .ok_or_else(|| EvalError::Mcap {
+                    path: pred_path.to_owned(),
+                    reason: "file changed while reading".into(),
+                })?;
             pred_at += 1;
             if pred_at - 1 == i {
                 break depth_of(pred_path, &msg)?;

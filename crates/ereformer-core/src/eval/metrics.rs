@@ -248,14 +248,22 @@ mod tests {
         let g = GroupMetrics::of_pixels(&t, &p);
         let close = |a: f64, b: f64| (a - b).abs() < 1e-6;
         assert!(close(g.get(Metric::AbsRelDiff), 0.5 * (1.0 / (4.0 + 1e-5))));
-        assert!(close(g.get(Metric::SquRelDiff), 0.5 * (1.0 / (16.0 + 1e-5))));
+        assert!(close(
+            g.get(Metric::SquRelDiff),
+            0.5 * (1.0 / (16.0 + 1e-5))
+        ));
         assert!(close(g.get(Metric::RmsLinear), (0.5f64).sqrt()));
         assert!(close(g.get(Metric::MeanDepthError), 0.5));
         assert!(close(g.get(Metric::MedianDiff), 0.5));
         assert_eq!(g.get(Metric::ThresholdDelta1), 1.0);
         let l = (5.0f64 + 1e-5).ln() - (4.0f64 + 1e-5).ln();
-        assert!(close(g.get(Metric::SiLog), l * l / 2.0 - (l / 2.0) * (l / 2.0)));
-        assert!(GroupMetrics::of_pixels(&[], &[]).get(Metric::SiLog).is_nan());
+        assert!(close(
+            g.get(Metric::SiLog),
+            l * l / 2.0 - (l / 2.0) * (l / 2.0)
+        ));
+        assert!(GroupMetrics::of_pixels(&[], &[])
+            .get(Metric::SiLog)
+            .is_nan());
     }
 
     #[test]
@@ -263,7 +271,11 @@ mod tests {
         let m = Metrics {
             frames: 1,
             all: GroupMetrics::ZERO,
-            cutoff: [GroupMetrics::ZERO, GroupMetrics([1.0; 14]), GroupMetrics::NAN],
+            cutoff: [
+                GroupMetrics::ZERO,
+                GroupMetrics([1.0; 14]),
+                GroupMetrics::NAN,
+            ],
         };
         let e = m.entries();
         assert_eq!(e.len(), 56);

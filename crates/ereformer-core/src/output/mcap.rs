@@ -106,7 +106,12 @@ impl McapDepthWriter {
         }
     }
 
-    fn put(&mut self, channel: u16, frame: &DepthFrame, msg: &ImageMsg<'_>) -> Result<(), OutputError> {
+    fn put(
+        &mut self,
+        channel: u16,
+        frame: &DepthFrame,
+        msg: &ImageMsg<'_>,
+    ) -> Result<(), OutputError> {
         let header = MessageHeader {
             channel_id: channel,
             // Wraps after 2^32 frames, which the MCAP spec allows for sequence numbers.

@@ -323,7 +323,10 @@ pub(crate) fn check_shapes(frame: &DepthFrame) -> Result<(), OutputError> {
             });
         }
     }
-    if h > u32::MAX as usize / 4 || w > u32::MAX as usize / 4 || (h * w).saturating_mul(4) > u32::MAX as usize {
+    if h > u32::MAX as usize / 4
+        || w > u32::MAX as usize / 4
+        || (h * w).saturating_mul(4) > u32::MAX as usize
+    {
         return Err(OutputError::TooLarge {
             index: frame.index,
             height: h,

@@ -12,8 +12,8 @@ use ndarray_npy::WriteNpyExt;
 
 use super::atomic::PartialDir;
 use super::{
-    check_shapes, check_units, frame_file_name, DepthFrame, DepthUnits, DepthWriter,
-    OutputConfig, OutputError, OutputFormat, Progress, Summary,
+    check_shapes, check_units, frame_file_name, DepthFrame, DepthUnits, DepthWriter, OutputConfig,
+    OutputError, OutputFormat, Progress, Summary,
 };
 
 /// A folder of float32 `.npy` maps.

@@ -136,7 +136,10 @@ pub fn colorize_events(events: ArrayView3<f32>) -> RgbImage {
     let mut img = RgbImage::new(w, h);
     for y in 0..h {
         for x in 0..w {
-            let (on, off) = (events[[0, y, x]], events.get([1, y, x]).copied().unwrap_or(0.0));
+            let (on, off) = (
+                events[[0, y, x]],
+                events.get([1, y, x]).copied().unwrap_or(0.0),
+            );
             let c = if on <= 0.0 && off <= 0.0 {
                 [255, 255, 255]
             } else if on >= off {
@@ -187,7 +190,14 @@ pub fn compose(frame: &DepthFrame, style: &PreviewStyle, side: bool) -> RgbImage
 
 /// Writes an 8-bit RGB PNG (no time chunk, so identical images give identical files).
 pub fn write_png_rgb(path: &Path, img: &RgbImage) -> Result<(), OutputError> {
-    write_png(path, img.width, img.height, png::ColorType::Rgb, png::BitDepth::Eight, &img.data)
+    write_png(
+        path,
+        img.width,
+        img.height,
+        png::ColorType::Rgb,
+        png::BitDepth::Eight,
+        &img.data,
+    )
 }
 
 pub(crate) fn write_png(
