@@ -21,7 +21,7 @@ const T0: u64 = 1_700_000_000_250_000_000;
 
 fn frame(k: u64) -> DepthFrame {
     let depth = Array2::from_shape_fn((12, 16), |(y, x)| {
-        if (x + 2 * y + k as usize) % 13 == 0 {
+        if (x + 2 * y + k as usize).rem_euclid(13) == 0 {
             f32::NAN // no depth
         } else if x == 15 && y == 0 {
             90.0 // beyond 65.535 m: saturates in millimetres

@@ -16,7 +16,7 @@ const PERIOD: u64 = 50_000_000;
 
 fn target(k: u64) -> Array2<f32> {
     Array2::from_shape_fn((5, 7), |(y, x)| {
-        if (x * y + k as usize) % 5 == 0 {
+        if (x * y + k as usize).rem_euclid(5) == 0 {
             f32::NAN
         } else {
             3.0 + 4.0 * y as f32 + x as f32 * 0.5 + k as f32

@@ -19,7 +19,7 @@ fn frames() -> Vec<DepthFrame> {
     (0..5u64)
         .map(|k| {
             let depth = Array2::from_shape_fn((6, 8), |(y, x)| {
-                if (x + y + k as usize) % 11 == 0 {
+                if (x + y + k as usize).rem_euclid(11) == 0 {
                     f32::NAN
                 } else {
                     2.0 + 0.75 * x as f32 + 3.0 * y as f32 + k as f32

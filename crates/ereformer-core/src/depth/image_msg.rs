@@ -109,8 +109,8 @@ struct CdrWriter {
 
 impl CdrWriter {
     fn align(&mut self, n: usize) {
-        // Offsets count from the end of the encapsulation header.
-        while (self.out.len() - 4) % n != 0 {
+        // Offsets count from the end of the encapsulation header; n is 1, 2, 4 or 8.
+        while (self.out.len() - 4) & (n - 1) != 0 {
             self.out.push(0);
         }
     }
@@ -138,7 +138,7 @@ struct Cursor<'a> {
 impl<'a> Cursor<'a> {
     fn take(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], DepthError> {
         if self.aligned {
-            let align = n.min(4).max(1);
+            let align = n.clamp(1, 4);
             let rel = self.pos - self.origin;
             self.pos += (align - rel % align) % align;
         }

@@ -189,7 +189,8 @@ pub trait DepthWriter {
 
 /// Any of the writers, chosen at run time by [`create`].
 pub enum AnyDepthWriter {
-    Mcap(McapDepthWriter),
+    // Boxed: the mcap writer's state is far larger than the folder writers'.
+    Mcap(Box<McapDepthWriter>),
     Npy(NpyWriter),
     Png16(Png16Writer),
     Preview(PreviewWriter),
@@ -198,7 +199,7 @@ pub enum AnyDepthWriter {
 /// Opens the writer `config.format` names.
 pub fn create(config: &OutputConfig) -> Result<AnyDepthWriter, OutputError> {
     Ok(match config.format {
-        OutputFormat::Mcap => AnyDepthWriter::Mcap(McapDepthWriter::create(config)?),
+        OutputFormat::Mcap => AnyDepthWriter::Mcap(Box::new(McapDepthWriter::create(config)?)),
         OutputFormat::Npy => AnyDepthWriter::Npy(NpyWriter::create(config)?),
         OutputFormat::Png16 => AnyDepthWriter::Png16(Png16Writer::create(config)?),
         OutputFormat::Preview => AnyDepthWriter::Preview(PreviewWriter::create(config)?),
@@ -216,7 +217,7 @@ impl DepthWriter for AnyDepthWriter {
     }
     fn finish(self) -> Result<Summary, OutputError> {
         match self {
-            AnyDepthWriter::Mcap(w) => w.finish(),
+            AnyDepthWriter::Mcap(w) => (*w).finish(),
             AnyDepthWriter::Npy(w) => w.finish(),
             AnyDepthWriter::Png16(w) => w.finish(),
             AnyDepthWriter::Preview(w) => w.finish(),

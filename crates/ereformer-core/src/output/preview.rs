@@ -136,10 +136,8 @@ pub fn colorize_events(events: ArrayView3<f32>) -> RgbImage {
     let mut img = RgbImage::new(w, h);
     for y in 0..h {
         for x in 0..w {
-            let (on, off) = (
-                events[[0, y, x]],
-                events.get([1, y, x]).copied().unwrap_or(0.0),
-            );
+            let at = |c: usize| events.get([c, y, x]).copied().unwrap_or(0.0);
+            let (on, off) = (at(0), at(1));
             let c = if on <= 0.0 && off <= 0.0 {
                 [255, 255, 255]
             } else if on >= off {
