@@ -19,6 +19,8 @@ enum Command {
     Convert(commands::convert::ConvertArgs),
     /// Write untrained, seeded weights for a preset.
     Init(commands::init::InitArgs),
+    /// Score predicted depth against ground truth with the reference's metrics.
+    Eval(commands::eval::EvalArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -27,6 +29,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(args) => commands::bench::run(args),
         Command::Convert(args) => commands::convert::run(args),
         Command::Init(args) => commands::init::run(args),
+        Command::Eval(args) => commands::eval::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

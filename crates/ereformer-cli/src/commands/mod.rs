@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod convert;
+pub mod eval;
 pub mod init;
 
 use std::path::{Path, PathBuf};
