@@ -19,6 +19,8 @@ enum Command {
     Convert(commands::convert::ConvertArgs),
     /// Write untrained, seeded weights for a preset.
     Init(commands::init::InitArgs),
+    /// Run the network over a .npy stack of event tensors.
+    Predict(commands::predict::PredictArgs),
     /// Score predicted depth against ground truth with the reference's metrics.
     Eval(commands::eval::EvalArgs),
 }
@@ -29,6 +31,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(args) => commands::bench::run(args),
         Command::Convert(args) => commands::convert::run(args),
         Command::Init(args) => commands::init::run(args),
+        Command::Predict(args) => commands::predict::run(args),
         Command::Eval(args) => commands::eval::run(args),
     };
     match result {

@@ -8,6 +8,7 @@
 //! the [`model`] with weights from [`weights`]) → depth → [`output`]; [`eval`] scores depth
 //! against ground truth with the reference's metrics.
 
+pub mod atomic;
 pub mod binning;
 pub mod depth;
 pub mod engine;

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod convert;
 pub mod eval;
 pub mod init;
+pub mod predict;
 
 use std::path::{Path, PathBuf};
 
@@ -73,12 +74,4 @@ pub fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
-}
-
-/// Refuses to replace an existing output unless `force`.
-pub fn check_overwrite(path: &Path, force: bool) -> anyhow::Result<()> {
-    if path.exists() && !force {
-        anyhow::bail!("{} exists; pass --force to overwrite it", path.display());
-    }
-    Ok(())
 }

@@ -12,12 +12,12 @@ use std::io::{BufWriter, Write};
 use ::mcap::records::{MessageHeader, Metadata};
 use ::mcap::{Compression, WriteOptions, Writer};
 
-use super::atomic::PartialFile;
 use super::preview::{compose, PreviewStyle};
 use super::{
     check_shapes, check_units, metres_to_millimetres, DepthFrame, DepthUnits, DepthWriter,
     OutputConfig, OutputError, OutputFormat, Progress, Summary,
 };
+use crate::atomic::PartialFile;
 use crate::depth::image_msg::{encode_cdr, ImageMsg, IMAGE_ROS2MSG, IMAGE_SCHEMA_NAME};
 
 /// Writes depth frames as ROS 2 image messages into one MCAP file.

@@ -20,7 +20,6 @@
 //! assert_eq!(summary.frames, 1);
 //! ```
 
-mod atomic;
 pub mod mcap;
 pub mod npy;
 pub mod png16;
@@ -182,6 +181,17 @@ pub enum OutputError {
 }
 
 /// A depth sink. `finish` consumes the writer and makes the output visible.
+impl From<crate::atomic::AtomicError> for OutputError {
+    fn from(e: crate::atomic::AtomicError) -> Self {
+        use crate::atomic::AtomicError;
+        match e {
+            AtomicError::Exists { path } => OutputError::Exists { path },
+            AtomicError::BadPath { path } => OutputError::BadPath { path },
+            AtomicError::Io { path, source } => OutputError::Io { path, source },
+        }
+    }
+}
+
 pub trait DepthWriter {
     fn write(&mut self, frame: &DepthFrame) -> Result<(), OutputError>;
     fn finish(self) -> Result<Summary, OutputError>;

@@ -10,11 +10,11 @@ use std::io::BufWriter;
 
 use ndarray_npy::WriteNpyExt;
 
-use super::atomic::PartialDir;
 use super::{
     check_shapes, check_units, frame_file_name, DepthFrame, DepthUnits, DepthWriter, OutputConfig,
     OutputError, OutputFormat, Progress, Summary,
 };
+use crate::atomic::PartialDir;
 
 /// A folder of float32 `.npy` maps.
 pub struct NpyWriter {

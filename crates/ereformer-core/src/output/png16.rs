@@ -2,12 +2,12 @@
 //! saturating at 65535 = 65.535 m), the KITTI/REP 118 convention most depth tools read,
 //! plus `timestamps.txt` (`index stamp_ns` per line).
 
-use super::atomic::PartialDir;
 use super::preview::write_png;
 use super::{
     check_shapes, check_units, frame_file_name, metres_to_millimetres, DepthFrame, DepthUnits,
     DepthWriter, OutputConfig, OutputError, OutputFormat, Progress, Summary,
 };
+use crate::atomic::PartialDir;
 
 /// A folder of 16-bit millimetre PNG.
 pub struct Png16Writer {

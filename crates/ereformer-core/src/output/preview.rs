@@ -13,11 +13,11 @@ use std::path::Path;
 
 use ndarray::{ArrayView2, ArrayView3};
 
-use super::atomic::PartialDir;
 use super::{
     check_shapes, frame_file_name, DepthFrame, DepthWriter, OutputConfig, OutputError,
     OutputFormat, Progress, Summary,
 };
+use crate::atomic::PartialDir;
 
 /// An 8-bit RGB image, rows top to bottom, `data.len() == 3·width·height`.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -1,7 +1,6 @@
 //! Saving any loadable checkpoint as safetensors, with its configuration in the metadata.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, TensorView};
@@ -82,30 +81,7 @@ pub fn save_safetensors(
     );
     let bytes =
         safetensors::serialize(views, Some(metadata)).map_err(|e| write_err(e.to_string()))?;
-    crate::weights::convert::write_atomically(out, &bytes).map_err(write_err)
-}
-
-/// Writes `bytes` to a temporary file beside `path`, then renames it into place, so a reader
-/// never sees a half-written file and a failed write leaves nothing that looks complete.
-pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> std::result::Result<(), String> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_owned(),
-        _ => std::path::PathBuf::from("."),
-    };
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "output".into());
-    let tmp = dir.join(format!(".{name}.partial-{}", std::process::id()));
-    let result = (|| {
-        let mut file = std::fs::File::create(&tmp)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(e.to_string());
-    }
-    Ok(())
+    crate::atomic::write_file(out, &bytes, force)
+        .map(|_| ())
+        .map_err(|e| write_err(e.to_string()))
 }

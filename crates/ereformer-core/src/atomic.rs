@@ -9,7 +9,22 @@ use std::path::{Path, PathBuf};
 
 use tempfile::{Builder, TempDir, TempPath};
 
-use super::OutputError;
+/// Why an atomic write could not start or finish.
+#[derive(Debug, thiserror::Error)]
+pub enum AtomicError {
+    #[error("{path} exists (use force to replace it)")]
+    Exists { path: PathBuf },
+    #[error("{path} is not a usable output path (it names no file)")]
+    BadPath { path: PathBuf },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+type OutputError = AtomicError;
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
     move |source| OutputError::Io {
@@ -20,7 +35,7 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
 
 /// Refuses an existing target unless `force`: checked when a writer opens (fail before any
 /// work) and again when it finishes.
-pub(crate) fn check_target(target: &Path, force: bool) -> Result<(), OutputError> {
+pub fn check_target(target: &Path, force: bool) -> Result<(), OutputError> {
     if !force && std::fs::symlink_metadata(target).is_ok() {
         return Err(OutputError::Exists {
             path: target.to_owned(),
@@ -59,14 +74,14 @@ fn builder(prefix: &str, mode: u32) -> Builder<'_, '_> {
 }
 
 /// A single output file being written.
-pub(crate) struct PartialFile {
+pub struct PartialFile {
     temp: TempPath,
     target: PathBuf,
     force: bool,
 }
 
 impl PartialFile {
-    pub(crate) fn create(target: &Path, force: bool) -> Result<(File, Self), OutputError> {
+    pub fn create(target: &Path, force: bool) -> Result<(File, Self), OutputError> {
         check_target(target, force)?;
         let (parent, prefix) = parent_and_prefix(target)?;
         let named = builder(&prefix, 0o666)
@@ -84,7 +99,7 @@ impl PartialFile {
     }
 
     /// Moves the finished temporary onto the target.
-    pub(crate) fn commit(self) -> Result<PathBuf, OutputError> {
+    pub fn commit(self) -> Result<PathBuf, OutputError> {
         let target = self.target;
         let result = if self.force {
             self.temp.persist(&target)
@@ -106,14 +121,14 @@ impl PartialFile {
 }
 
 /// An output folder being filled.
-pub(crate) struct PartialDir {
+pub struct PartialDir {
     dir: TempDir,
     target: PathBuf,
     force: bool,
 }
 
 impl PartialDir {
-    pub(crate) fn create(target: &Path, force: bool) -> Result<Self, OutputError> {
+    pub fn create(target: &Path, force: bool) -> Result<Self, OutputError> {
         check_target(target, force)?;
         let (parent, prefix) = parent_and_prefix(target)?;
         let dir = builder(&prefix, 0o777)
@@ -127,13 +142,13 @@ impl PartialDir {
     }
 
     /// Where files go until [`Self::commit`].
-    pub(crate) fn path(&self) -> &Path {
+    pub fn path(&self) -> &Path {
         self.dir.path()
     }
 
     /// Renames the folder onto the target. With `force` an existing target is first moved to a
     /// hidden name and removed after the rename, so a failure leaves the old output in place.
-    pub(crate) fn commit(self) -> Result<PathBuf, OutputError> {
+    pub fn commit(self) -> Result<PathBuf, OutputError> {
         let target = self.target;
         let exists = std::fs::symlink_metadata(&target).is_ok();
         if exists && !self.force {
@@ -166,4 +181,15 @@ impl PartialDir {
         drop(trash);
         Ok(target)
     }
+}
+
+/// Writes `bytes` to `target` atomically (refusing an existing target unless `force`).
+pub fn write_file(target: &Path, bytes: &[u8], force: bool) -> Result<PathBuf, AtomicError> {
+    use std::io::Write;
+    let (mut file, partial) = PartialFile::create(target, force)?;
+    file.write_all(bytes)
+        .and_then(|()| file.sync_all())
+        .map_err(io_err(target))?;
+    drop(file);
+    partial.commit()
 }
