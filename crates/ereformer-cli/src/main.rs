@@ -13,11 +13,14 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Topics, message types, event counts, sensor size and time span of a recording.
+    Info(commands::info::InfoArgs),
 }
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Info(args) => commands::info::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

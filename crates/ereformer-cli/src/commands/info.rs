@@ -1,0 +1,95 @@
+//! `ereformer info FILE [--topic T] [--json]`: what a recording holds (spec
+//! `event-formats.md` §5). The facts come from `ereformer_core::events::file_info`; this file
+//! only formats them.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use ereformer_core::events::{file_info, FileInfo, InfoOptions};
+
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    /// MCAP recording.
+    pub file: PathBuf,
+    /// Report only this topic.
+    #[arg(long)]
+    pub topic: Option<String>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Skip damaged chunks (counted in the warnings) instead of stopping at the first.
+    #[arg(long)]
+    pub lenient: bool,
+}
+
+pub fn run(args: InfoArgs) -> anyhow::Result<()> {
+    let outcome = file_info(
+        &args.file,
+        &InfoOptions {
+            topic: args.topic.clone(),
+            lenient: args.lenient,
+        },
+    );
+    if args.json {
+        let text = serde_json::to_string_pretty(&outcome.info).context("formatting JSON")?;
+        println!("{text}");
+    } else {
+        print!("{}", table(&outcome.info));
+    }
+    for w in &outcome.info.warnings {
+        eprintln!("warning: {w}");
+    }
+    match outcome.error {
+        Some(e) => Err(anyhow::Error::new(e).context(format!("reading {}", args.file.display()))),
+        None => Ok(()),
+    }
+}
+
+fn opt<T: std::fmt::Display>(v: &Option<T>) -> String {
+    v.as_ref()
+        .map(|v| v.to_string())
+        .unwrap_or_else(|| "-".into())
+}
+
+fn table(info: &FileInfo) -> String {
+    let mut out = format!("{}\n", info.file);
+    for t in &info.topics {
+        out += &format!(
+            "  {}  [{} / {}{}]  {} messages\n",
+            t.topic,
+            t.schema,
+            t.message_encoding,
+            if t.schema_encoding.is_empty() {
+                String::new()
+            } else {
+                format!(", schema {}", t.schema_encoding)
+            },
+            t.messages
+        );
+        if let Some(e) = &t.events {
+            out += &format!(
+                "    encoding {}  sensor {}x{}  frame_id {}\n",
+                opt(&e.encoding),
+                opt(&e.width),
+                opt(&e.height),
+                opt(&e.frame_id)
+            );
+            out += &format!(
+                "    events {} (on {}, off {})  triggers {}  dropped out of sensor {}\n",
+                e.events, e.on, e.off, e.triggers, e.dropped
+            );
+            out += &format!(
+                "    t {} .. {} us  span {} s  mean rate {} ev/s\n",
+                opt(&e.first_t_us),
+                opt(&e.last_t_us),
+                e.duration_s
+                    .map(|d| format!("{d:.6}"))
+                    .unwrap_or_else(|| "-".into()),
+                e.mean_rate_ev_per_s
+                    .map(|r| format!("{r:.0}"))
+                    .unwrap_or_else(|| "-".into())
+            );
+        }
+    }
+    out
+}

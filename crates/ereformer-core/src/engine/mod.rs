@@ -1,0 +1,1 @@
+//! (module under construction; placeholder so the events branch builds — take the owner's version on merge)

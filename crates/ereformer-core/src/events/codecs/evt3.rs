@@ -1,0 +1,243 @@
+//! Prophesee EVT 3.0 decoder (spec `event-formats.md` §3.1).
+
+use super::carry::Carry;
+use super::{PacketContext, PayloadDecoder};
+use crate::events::error::DecodeError;
+use crate::events::event::{EventSink, Trigger};
+
+/// EVT3 state. Time base, wraps and addresses persist across the messages of a topic; the
+/// message's `time_base` and header stamp are not used (spec §3.1, §4).
+#[derive(Debug, Clone, Default)]
+pub struct Evt3Decoder {
+    /// `(wraps << 24) | (time_high << 12)`.
+    high: u64,
+    time_low: u64,
+    seen_time_high: bool,
+    /// A TIME_HIGH followed by a TIME_LOW has been seen; never re-synchronises after.
+    synced: bool,
+    y: u32,
+    base_x: u32,
+    vector_pol: bool,
+    width: u32,
+    height: u32,
+    carry: Carry<2>,
+    /// Bytes of the current message fed so far (for error positions).
+    at: usize,
+    wraps: u64,
+}
+
+impl Evt3Decoder {
+    /// Number of 24-bit time wraps counted so far.
+    pub fn wraps(&self) -> u64 {
+        self.wraps
+    }
+
+    #[inline(always)]
+    fn t(&self) -> i64 {
+        (self.high | self.time_low) as i64
+    }
+
+    #[inline(always)]
+    fn word(&mut self, w: u16, at: usize, sink: &mut EventSink) -> Result<(), DecodeError> {
+        let ty = w >> 12;
+        match ty {
+            0x8 => {
+                let th = (w & 0xFFF) as u64;
+                let last = (self.high >> 12) & 0xFFF;
+                // Small backward steps are jitter, not wraps.
+                if th < last && last - th > 10 {
+                    self.high = self.high.wrapping_add(1 << 24);
+                    self.wraps += 1;
+                }
+                self.high = (self.high & !0xFF_FFFF) | (th << 12);
+                self.seen_time_high = true;
+            }
+            0x6 => {
+                self.time_low = (w & 0xFFF) as u64;
+                if self.seen_time_high {
+                    self.synced = true;
+                }
+            }
+            0x1 | 0x9 | 0xB | 0xC | 0xD => {
+                return Err(DecodeError::ReservedWord {
+                    encoding: "evt3",
+                    word_type: ty,
+                    at,
+                })
+            }
+            _ if !self.synced => {}
+            0x0 => self.y = (w & 0x7FF) as u32,
+            0x2 => {
+                let t = self.t();
+                sink.push_checked(
+                    t,
+                    (w & 0x7FF) as u32,
+                    self.y,
+                    w & 0x800 != 0,
+                    self.width,
+                    self.height,
+                );
+            }
+            0x3 => {
+                self.base_x = (w & 0x7FF) as u32;
+                self.vector_pol = w & 0x800 != 0;
+            }
+            0x4 => self.vector((w & 0xFFF) as u32, 12, sink),
+            0x5 => self.vector((w & 0xFF) as u32, 8, sink),
+            0xA => sink.triggers.push(Trigger {
+                t: self.t(),
+                id: (w >> 8) & 0xF,
+                rising: w & 1 != 0,
+            }),
+            // TIME_LOW/HIGH handled above; CONTINUED_4, OTHERS, CONTINUED_12: ignored.
+            _ => {}
+        }
+        Ok(())
+    }
+
+    #[inline(always)]
+    fn vector(&mut self, mut mask: u32, width: u32, sink: &mut EventSink) {
+        let t = self.t();
+        // LSB first: bit 0 is base_x.
+        while mask != 0 {
+            let i = mask.trailing_zeros();
+            sink.push_checked(
+                t,
+                self.base_x.wrapping_add(i),
+                self.y,
+                self.vector_pol,
+                self.width,
+                self.height,
+            );
+            mask &= mask - 1;
+        }
+        // base_x advances whether or not bits are set.
+        self.base_x = self.base_x.wrapping_add(width);
+    }
+}
+
+impl PayloadDecoder for Evt3Decoder {
+    fn begin_message(&mut self, ctx: &PacketContext) {
+        self.width = ctx.width;
+        self.height = ctx.height;
+        self.carry.clear();
+        self.at = 0;
+    }
+
+    fn feed(&mut self, bytes: &[u8], sink: &mut EventSink) -> Result<(), DecodeError> {
+        let before = self.at;
+        self.at += bytes.len();
+        let (head, rest) = self.carry.complete(bytes);
+        let used = bytes.len() - rest.len();
+        if let Some(w) = head {
+            self.word(
+                u16::from_le_bytes(w),
+                (before + used).saturating_sub(2),
+                sink,
+            )?;
+        }
+        let start = before + used;
+        let words = rest.chunks_exact(2);
+        let tail = words.remainder();
+        for (i, w) in words.enumerate() {
+            self.word(u16::from_le_bytes([w[0], w[1]]), start + 2 * i, sink)?;
+        }
+        self.carry.stash(tail);
+        Ok(())
+    }
+
+    fn end_message(&mut self) {
+        // An odd trailing byte is ignored (spec §3.1).
+        self.carry.clear();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn decode(words: &[u16], w: u32, h: u32) -> (EventSink, Evt3Decoder) {
+        let mut d = Evt3Decoder::default();
+        let mut sink = EventSink::default();
+        let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+        d.begin_message(&PacketContext {
+            time_base_ns: 0,
+            width: w,
+            height: h,
+        });
+        d.feed(&bytes, &mut sink).unwrap();
+        d.end_message();
+        (sink, d)
+    }
+
+    #[test]
+    fn skips_until_time_high_then_time_low() {
+        let (s, _) = decode(
+            &[0x0005, 0x2003, 0x8001, 0x2004, 0x6002, 0x0007, 0x2803],
+            640,
+            480,
+        );
+        assert_eq!(s.events.len(), 1);
+        assert_eq!(
+            s.events[0],
+            crate::events::Event {
+                t: (1 << 12) | 2,
+                x: 3,
+                y: 7,
+                p: 1
+            }
+        );
+    }
+
+    #[test]
+    fn vectors_are_lsb_first_and_advance_base_x() {
+        let (s, _) = decode(
+            &[0x8000, 0x6000, 0x0001, 0x3010, 0x4000, 0x4005, 0x5081],
+            640,
+            480,
+        );
+        let xs: Vec<u16> = s.events.iter().map(|e| e.x).collect();
+        assert_eq!(xs, vec![0x10 + 12, 0x10 + 14, 0x10 + 24, 0x10 + 31]);
+    }
+
+    #[test]
+    fn counts_wraps_but_not_jitter() {
+        let (s, d) = decode(
+            &[0x8FFF, 0x6000, 0x8FF8, 0x8FFF, 0x8000, 0x6001, 0x2001],
+            640,
+            480,
+        );
+        assert_eq!(d.wraps(), 1);
+        assert_eq!(s.events[0].t, (1 << 24) | 1);
+    }
+
+    #[test]
+    fn words_may_straddle_feeds_and_out_of_sensor_is_dropped() {
+        let words = [0x8000u16, 0x6000, 0x0001, 0x2005, 0x2300];
+        let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+        let mut d = Evt3Decoder::default();
+        let mut sink = EventSink::default();
+        d.begin_message(&PacketContext {
+            time_base_ns: 0,
+            width: 10,
+            height: 10,
+        });
+        for b in bytes.chunks(3) {
+            d.feed(b, &mut sink).unwrap();
+        }
+        d.end_message();
+        assert_eq!(sink.events.len(), 1);
+        assert_eq!(sink.dropped, 1);
+    }
+
+    #[test]
+    fn reserved_words_are_errors() {
+        let mut d = Evt3Decoder::default();
+        let mut sink = EventSink::default();
+        d.begin_message(&PacketContext::default());
+        assert!(matches!(
+            d.feed(&0x9000u16.to_le_bytes(), &mut sink),
+            Err(DecodeError::ReservedWord { word_type: 9, .. })
+        ));
+    }
+}

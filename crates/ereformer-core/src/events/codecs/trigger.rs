@@ -1,0 +1,52 @@
+//! The deprecated `trigger` encoding (spec `event-formats.md` §3.4): triggers only.
+
+use super::carry::Carry;
+use super::{PacketContext, PayloadDecoder};
+use crate::events::error::DecodeError;
+use crate::events::event::{EventSink, Trigger};
+
+/// One u64 per trigger: edge bit 63 (1 rising), id bits 62..48, dt ns bits 31..0.
+#[derive(Debug, Clone, Default)]
+pub struct TriggerDecoder {
+    time_base_ns: u64,
+    carry: Carry<8>,
+}
+
+impl TriggerDecoder {
+    #[inline(always)]
+    fn record(&mut self, v: u64, sink: &mut EventSink) {
+        let t_ns = self.time_base_ns as u128 + (v & 0xFFFF_FFFF) as u128;
+        sink.triggers.push(Trigger {
+            t: (t_ns / 1000) as i64,
+            id: ((v >> 48) & 0x7FFF) as u16,
+            rising: v >> 63 != 0,
+        });
+    }
+}
+
+impl PayloadDecoder for TriggerDecoder {
+    fn begin_message(&mut self, ctx: &PacketContext) {
+        self.time_base_ns = ctx.time_base_ns;
+        self.carry.clear();
+    }
+
+    fn feed(&mut self, bytes: &[u8], sink: &mut EventSink) -> Result<(), DecodeError> {
+        let (head, rest) = self.carry.complete(bytes);
+        if let Some(r) = head {
+            self.record(u64::from_le_bytes(r), sink);
+        }
+        let recs = rest.chunks_exact(8);
+        let tail = recs.remainder();
+        for r in recs {
+            let mut a = [0u8; 8];
+            a.copy_from_slice(r);
+            self.record(u64::from_le_bytes(a), sink);
+        }
+        self.carry.stash(tail);
+        Ok(())
+    }
+
+    fn end_message(&mut self) {
+        self.carry.clear();
+    }
+}

@@ -1,0 +1,651 @@
+//! Streaming MCAP container reader (spec `event-formats.md` §1).
+//!
+//! Records are parsed by the `mcap` crate (`mcap::parse_record`, `mcap::read::ChunkReader`,
+//! the sans-io `SummaryReader`); only the 9-byte record framing of the top level is walked here,
+//! because the crate's linear readers cannot do three things the spec needs (§1.4): report the
+//! file offset of the record that failed, tell a cut-off file (warning, keep what was read) from
+//! a corrupt record length in a complete file (error), and check a hostile length against the
+//! bytes actually left before reading. Chunks are decompressed here with the same `zstd`/`lz4`
+//! crates the `mcap` crate uses, into a buffer that grows with the data actually produced and
+//! never past the declared (and capped) `uncompressed_size`: the crate's chunk reader would
+//! reserve whatever an inner record length claims, which a hostile file controls. The CRC is
+//! checked before any record of the chunk is yielded (a stored CRC of 0 means none).
+//!
+//! Memory: one record body (the largest record read so far) plus one decompressed chunk and its
+//! records, whatever the file length. [`McapReader::buffered_bytes`] reports it.
+
+use std::collections::VecDeque;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+
+use mcap::records::{op, ChunkHeader, Record};
+
+use super::error::EventsError;
+
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+const PREFIX_LEN: u64 = 9;
+/// Footer record: opcode + length + 8 + 8 + 4.
+const FOOTER_RECORD_LEN: u64 = 9 + 20;
+
+/// Options of the container reader.
+#[derive(Debug, Clone)]
+pub struct McapOptions {
+    /// Skip (and count) chunks that fail their CRC or cannot be decompressed instead of failing.
+    pub lenient: bool,
+    /// Largest `uncompressed_size` a chunk may declare (spec §1.2: never allocate it blindly).
+    pub max_chunk_bytes: u64,
+    /// Largest record accepted when the file length is unknown (a stream).
+    pub max_record_bytes: u64,
+}
+
+impl Default for McapOptions {
+    fn default() -> Self {
+        Self {
+            lenient: false,
+            max_chunk_bytes: 1 << 30,
+            max_record_bytes: 1 << 32,
+        }
+    }
+}
+
+/// A Schema record (top level, inside a chunk, or in the summary).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SchemaRecord {
+    pub id: u16,
+    pub name: String,
+    pub encoding: String,
+}
+
+/// A Channel record.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChannelRecord {
+    pub id: u16,
+    pub schema_id: u16,
+    pub topic: String,
+    pub message_encoding: String,
+}
+
+/// A Message record with its payload.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MessageRecord {
+    pub channel_id: u16,
+    pub sequence: u32,
+    pub log_time: u64,
+    pub publish_time: u64,
+    pub data: Vec<u8>,
+    /// File offset of the Message record, or of the Chunk record that holds it.
+    pub offset: u64,
+}
+
+/// What the container reader yields, in file order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum McapItem {
+    Schema(SchemaRecord),
+    Channel(ChannelRecord),
+    Message(MessageRecord),
+}
+
+/// Something the reader recovered from instead of failing.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Warning {
+    /// The file ends inside the record at `offset` (a recorder that crashed): every complete
+    /// message before it was yielded.
+    Truncated { offset: u64, file_len: u64 },
+    /// Lenient mode skipped a damaged chunk.
+    SkippedChunk { offset: u64, reason: String },
+    /// A non-event message of the selected topic, or a second event topic in a stream.
+    Other(String),
+}
+
+impl std::fmt::Display for Warning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Warning::Truncated { offset, file_len } => write!(
+                f,
+                "file is truncated: the record at offset {offset} runs past the end of the file \
+                 ({file_len} bytes); every complete message before it was read"
+            ),
+            Warning::SkippedChunk { offset, reason } => {
+                write!(f, "skipped damaged chunk at offset {offset}: {reason}")
+            }
+            Warning::Other(s) => f.write_str(s),
+        }
+    }
+}
+
+/// What is known about the end of the file before streaming it (from seeking).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FileEnd {
+    pub file_len: Option<u64>,
+    /// Whether the file ends with the magic (complete file, spec §1.4).
+    pub ends_with_magic: bool,
+    /// `Footer.summary_start` (0 = no summary).
+    pub summary_start: u64,
+}
+
+impl FileEnd {
+    /// Looks at the end of a seekable source, then rewinds it to the start.
+    pub fn probe<R: Read + Seek>(src: &mut R) -> std::io::Result<Self> {
+        let file_len = src.seek(SeekFrom::End(0))?;
+        let mut end = FileEnd {
+            file_len: Some(file_len),
+            ..Default::default()
+        };
+        if file_len >= 8 + 8 {
+            src.seek(SeekFrom::Start(file_len - 8))?;
+            let mut tail = [0u8; 8];
+            src.read_exact(&mut tail)?;
+            end.ends_with_magic = &tail == MAGIC;
+        }
+        if end.ends_with_magic && file_len >= 8 + FOOTER_RECORD_LEN + 8 {
+            src.seek(SeekFrom::Start(file_len - 8 - FOOTER_RECORD_LEN))?;
+            let mut footer = [0u8; FOOTER_RECORD_LEN as usize];
+            src.read_exact(&mut footer)?;
+            if footer[0] == op::FOOTER {
+                if let Ok(Record::Footer(f)) = mcap::parse_record(op::FOOTER, &footer[9..]) {
+                    if f.summary_start < file_len {
+                        end.summary_start = f.summary_start;
+                    }
+                }
+            }
+        }
+        src.seek(SeekFrom::Start(0))?;
+        Ok(end)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum State {
+    Magic,
+    Records,
+    Done,
+}
+
+/// Streams the Schema, Channel and Message records of an MCAP file front to back, through
+/// chunks, using only the data section (the summary is an optimisation, spec §1.3).
+pub struct McapReader<R> {
+    src: R,
+    file: PathBuf,
+    opts: McapOptions,
+    end: FileEnd,
+    pos: u64,
+    state: State,
+    body: Vec<u8>,
+    chunk_buf: Vec<u8>,
+    pending: VecDeque<McapItem>,
+    pending_bytes: usize,
+    warnings: Vec<Warning>,
+    skipped_chunks: u64,
+    peak_buffered: usize,
+}
+
+impl McapReader<std::io::BufReader<std::fs::File>> {
+    /// Opens a file on disk.
+    pub fn open(path: &Path, opts: McapOptions) -> Result<Self, EventsError> {
+        let io = |source| EventsError::Io {
+            file: path.to_path_buf(),
+            source,
+        };
+        let mut f =
+            std::io::BufReader::with_capacity(1 << 16, std::fs::File::open(path).map_err(io)?);
+        let end = FileEnd::probe(&mut f).map_err(io)?;
+        Ok(Self::with_end(f, path, end, opts))
+    }
+}
+
+impl<R: Read> McapReader<R> {
+    /// A reader over any byte source positioned at the file's start. `end` tells what is known
+    /// about the end of the file; for a pure stream pass `FileEnd::default()`, and a record
+    /// that runs past the end of the stream is then taken as the truncation point.
+    pub fn with_end(src: R, name: &Path, end: FileEnd, opts: McapOptions) -> Self {
+        Self {
+            src,
+            file: name.to_path_buf(),
+            opts,
+            end,
+            pos: 0,
+            state: State::Magic,
+            body: Vec::new(),
+            chunk_buf: Vec::new(),
+            pending: VecDeque::new(),
+            pending_bytes: 0,
+            warnings: Vec::new(),
+            skipped_chunks: 0,
+            peak_buffered: 0,
+        }
+    }
+
+    pub fn file(&self) -> &Path {
+        &self.file
+    }
+
+    pub fn file_end(&self) -> FileEnd {
+        self.end
+    }
+
+    pub fn warnings(&self) -> &[Warning] {
+        &self.warnings
+    }
+
+    pub fn take_warnings(&mut self) -> Vec<Warning> {
+        std::mem::take(&mut self.warnings)
+    }
+
+    pub fn skipped_chunks(&self) -> u64 {
+        self.skipped_chunks
+    }
+
+    /// Bytes the reader holds now: record and chunk buffers and the queued records of the
+    /// current chunk.
+    pub fn buffered_bytes(&self) -> usize {
+        self.body.capacity() + self.chunk_buf.capacity() + self.pending_bytes
+    }
+
+    /// The largest [`Self::buffered_bytes`] seen so far.
+    pub fn peak_buffered_bytes(&self) -> usize {
+        self.peak_buffered.max(self.buffered_bytes())
+    }
+
+    /// File offset of the next record.
+    pub fn position(&self) -> u64 {
+        self.pos
+    }
+
+    fn io_err(&self, source: std::io::Error) -> EventsError {
+        EventsError::Io {
+            file: self.file.clone(),
+            source,
+        }
+    }
+
+    /// Reads up to `buf.len()` bytes, fewer only at end of input.
+    fn read_full(&mut self, buf: &mut [u8]) -> Result<usize, EventsError> {
+        let mut n = 0;
+        while n < buf.len() {
+            match self.src.read(&mut buf[n..]) {
+                Ok(0) => break,
+                Ok(k) => n += k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(self.io_err(e)),
+            }
+        }
+        Ok(n)
+    }
+
+    fn truncated(&mut self, offset: u64) {
+        let file_len = self.end.file_len.unwrap_or(self.pos);
+        log::warn!(
+            "{}: truncated at record offset {offset} ({file_len} bytes)",
+            self.file.display()
+        );
+        self.warnings.push(Warning::Truncated { offset, file_len });
+        self.state = State::Done;
+    }
+
+    fn bad_record(&self, offset: u64, opcode: u8, err: impl std::fmt::Display) -> EventsError {
+        EventsError::BadRecord {
+            file: self.file.clone(),
+            offset,
+            opcode,
+            reason: err.to_string(),
+        }
+    }
+
+    /// The next Schema, Channel or Message record in file order; `None` at the end of the data
+    /// section (or at a truncation point, with a [`Warning::Truncated`]).
+    pub fn next_item(&mut self) -> Result<Option<McapItem>, EventsError> {
+        let result = self.next_item_inner();
+        if result.is_err() {
+            self.state = State::Done;
+            self.pending.clear();
+            self.pending_bytes = 0;
+        }
+        result
+    }
+
+    fn next_item_inner(&mut self) -> Result<Option<McapItem>, EventsError> {
+        loop {
+            if let Some(item) = self.pending.pop_front() {
+                if let McapItem::Message(m) = &item {
+                    self.pending_bytes = self.pending_bytes.saturating_sub(m.data.len());
+                }
+                return Ok(Some(item));
+            }
+            match self.state {
+                State::Done => return Ok(None),
+                State::Magic => {
+                    let mut magic = [0u8; 8];
+                    let n = self.read_full(&mut magic)?;
+                    if n < 8 || &magic != MAGIC {
+                        return Err(EventsError::BadMagic {
+                            file: self.file.clone(),
+                            offset: 0,
+                        });
+                    }
+                    self.pos = 8;
+                    self.state = State::Records;
+                }
+                State::Records => {
+                    if let Some(item) = self.next_record()? {
+                        return Ok(Some(item));
+                    }
+                }
+            }
+        }
+    }
+
+    /// Reads one top-level record; returns an item for Schema/Channel/Message, queues chunk
+    /// contents, or returns `None` after handling anything else.
+    fn next_record(&mut self) -> Result<Option<McapItem>, EventsError> {
+        let offset = self.pos;
+        let mut prefix = [0u8; PREFIX_LEN as usize];
+        let n = self.read_full(&mut prefix)?;
+        if n < prefix.len() {
+            // No Footer and no end magic were reached: the recording was cut off here.
+            self.truncated(offset);
+            return Ok(None);
+        }
+        let opcode = prefix[0];
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&prefix[1..9]);
+        let length = u64::from_le_bytes(len_bytes);
+        let body_start = offset + PREFIX_LEN;
+
+        // Spec §1.4: check the length against what is left before reading or allocating.
+        if let Some(file_len) = self.end.file_len {
+            let left_in_file = file_len.saturating_sub(body_start);
+            if self.end.ends_with_magic {
+                let (limit_at, limit) = if self.end.summary_start > body_start
+                    && opcode != op::FOOTER
+                    && opcode != op::DATA_END
+                {
+                    (self.end.summary_start, "the summary section")
+                } else {
+                    (file_len.saturating_sub(8), "the end magic")
+                };
+                let available = limit_at.saturating_sub(body_start);
+                if length > available {
+                    return Err(EventsError::RecordLengthOutOfBounds {
+                        file: self.file.clone(),
+                        offset,
+                        opcode,
+                        length,
+                        available,
+                        limit,
+                    });
+                }
+            } else if length > left_in_file {
+                self.truncated(offset);
+                return Ok(None);
+            }
+        } else if length > self.opts.max_record_bytes {
+            return Err(EventsError::RecordLengthOutOfBounds {
+                file: self.file.clone(),
+                offset,
+                opcode,
+                length,
+                available: self.opts.max_record_bytes,
+                limit: "the record size limit",
+            });
+        }
+
+        self.body.clear();
+        let got = (&mut self.src)
+            .take(length)
+            .read_to_end(&mut self.body)
+            .map_err(|e| EventsError::Io {
+                file: self.file.clone(),
+                source: e,
+            })?;
+        if (got as u64) < length {
+            self.truncated(offset);
+            return Ok(None);
+        }
+        self.pos = body_start + length;
+
+        match opcode {
+            op::SCHEMA | op::CHANNEL | op::MESSAGE => {
+                let body = std::mem::take(&mut self.body);
+                let item = parse_data_record(opcode, &body, offset)
+                    .map_err(|e| self.bad_record(offset, opcode, e));
+                self.body = body;
+                item
+            }
+            op::CHUNK => {
+                match self.read_chunk(offset) {
+                    Ok(()) => {}
+                    Err(e) if self.opts.lenient && e.is_skippable_chunk_error() => {
+                        log::warn!("{e}");
+                        self.skipped_chunks += 1;
+                        self.warnings.push(Warning::SkippedChunk {
+                            offset,
+                            reason: e.to_string(),
+                        });
+                        self.pending.clear();
+                        self.pending_bytes = 0;
+                    }
+                    Err(e) => return Err(e),
+                }
+                self.peak_buffered = self.peak_buffered.max(self.buffered_bytes());
+                Ok(None)
+            }
+            // The data section ends here; the summary repeats what was streamed.
+            op::DATA_END | op::FOOTER => {
+                self.state = State::Done;
+                Ok(None)
+            }
+            // Header, MessageIndex, Attachment, Metadata, indexes, unknown opcodes: skipped.
+            _ => Ok(None),
+        }
+    }
+
+    fn read_chunk(&mut self, offset: u64) -> Result<(), EventsError> {
+        let body = std::mem::take(&mut self.body);
+        let result = self.read_chunk_body(offset, &body);
+        self.body = body;
+        result
+    }
+
+    fn read_chunk_body(&mut self, offset: u64, body: &[u8]) -> Result<(), EventsError> {
+        let (header, data) = match mcap::parse_record(op::CHUNK, body) {
+            Ok(Record::Chunk { header, data }) => (header, data),
+            Ok(other) => {
+                let reason = format!("parsed as opcode {:#04x}", other.opcode());
+                return Err(self.bad_record(offset, op::CHUNK, reason));
+            }
+            Err(e) => return Err(self.bad_record(offset, op::CHUNK, e)),
+        };
+        let declared = header.uncompressed_size;
+        if declared > self.opts.max_chunk_bytes {
+            return Err(EventsError::ChunkTooLarge {
+                file: self.file.clone(),
+                offset,
+                declared,
+                limit: self.opts.max_chunk_bytes,
+            });
+        }
+        let decompression_err = |reason: String| EventsError::ChunkDecompression {
+            file: self.file.clone(),
+            offset,
+            compression: header.compression.clone(),
+            reason,
+        };
+        let mut out = std::mem::take(&mut self.chunk_buf);
+        out.clear();
+        let records: &[u8] = match header.compression.as_str() {
+            "" => {
+                if data.len() as u64 != declared {
+                    self.chunk_buf = out;
+                    return Err(decompression_err(format!(
+                        "uncompressed chunk holds {} bytes but declares {declared}",
+                        data.len()
+                    )));
+                }
+                &data
+            }
+            "zstd" | "lz4" => {
+                let res = decompress(&header.compression, &data, declared, &mut out);
+                if let Err(reason) = res {
+                    self.chunk_buf = out;
+                    return Err(decompression_err(reason));
+                }
+                if out.len() as u64 != declared {
+                    let reason = format!(
+                        "decompressed to {}{} bytes but declares {declared}",
+                        out.len(),
+                        if out.len() as u64 > declared { "+" } else { "" }
+                    );
+                    self.chunk_buf = out;
+                    return Err(decompression_err(reason));
+                }
+                &out
+            }
+            other => {
+                self.chunk_buf = out;
+                return Err(EventsError::UnsupportedCompression {
+                    file: self.file.clone(),
+                    offset,
+                    compression: other.to_string(),
+                });
+            }
+        };
+        if header.uncompressed_crc != 0 {
+            let computed = crc32fast::hash(records);
+            if computed != header.uncompressed_crc {
+                let err = EventsError::ChunkCrc {
+                    file: self.file.clone(),
+                    offset,
+                    stored: header.uncompressed_crc,
+                    computed,
+                };
+                self.chunk_buf = out;
+                return Err(err);
+            }
+        }
+        let res = queue_chunk_records(records, offset, &mut self.pending, &mut self.pending_bytes);
+        self.chunk_buf = out;
+        res.map_err(|reason| EventsError::ChunkRecords {
+            file: self.file.clone(),
+            offset,
+            reason,
+        })
+    }
+}
+
+/// Decompresses a zstd or lz4 (frame) chunk into `out`, reading at most `declared + 1` bytes of
+/// output so a lying header shows as a size mismatch instead of unbounded growth.
+fn decompress(
+    compression: &str,
+    data: &[u8],
+    declared: u64,
+    out: &mut Vec<u8>,
+) -> Result<(), String> {
+    let cap = declared.saturating_add(1);
+    let res = match compression {
+        "zstd" => zstd::stream::read::Decoder::with_buffer(data)
+            .and_then(|d| d.take(cap).read_to_end(out)),
+        _ => lz4::Decoder::new(data).and_then(|d| d.take(cap).read_to_end(out)),
+    };
+    res.map(|_| ()).map_err(|e| e.to_string())
+}
+
+fn parse_data_record(opcode: u8, body: &[u8], offset: u64) -> Result<Option<McapItem>, String> {
+    match mcap::parse_record(opcode, body).map_err(|e| e.to_string())? {
+        Record::Schema { header, .. } => Ok(Some(McapItem::Schema(SchemaRecord {
+            id: header.id,
+            name: header.name,
+            encoding: header.encoding,
+        }))),
+        Record::Channel(c) => Ok(Some(McapItem::Channel(ChannelRecord {
+            id: c.id,
+            schema_id: c.schema_id,
+            topic: c.topic,
+            message_encoding: c.message_encoding,
+        }))),
+        Record::Message { header, data } => Ok(Some(McapItem::Message(MessageRecord {
+            channel_id: header.channel_id,
+            sequence: header.sequence,
+            log_time: header.log_time,
+            publish_time: header.publish_time,
+            data: data.into_owned(),
+            offset,
+        }))),
+        _ => Ok(None),
+    }
+}
+
+/// Walks the records of a verified, decompressed chunk with the crate's `ChunkReader` and queues
+/// its Schema, Channel and Message records.
+fn queue_chunk_records(
+    records: &[u8],
+    offset: u64,
+    out: &mut VecDeque<McapItem>,
+    out_bytes: &mut usize,
+) -> Result<(), String> {
+    // Already decompressed and CRC-checked: hand the crate a plain chunk without a CRC.
+    let header = ChunkHeader {
+        message_start_time: 0,
+        message_end_time: 0,
+        uncompressed_size: records.len() as u64,
+        uncompressed_crc: 0,
+        compression: String::new(),
+        compressed_size: records.len() as u64,
+    };
+    let reader = mcap::read::ChunkReader::new(header, records).map_err(|e| e.to_string())?;
+    for record in reader {
+        let item = match record.map_err(|e| e.to_string())? {
+            Record::Schema { header, .. } => McapItem::Schema(SchemaRecord {
+                id: header.id,
+                name: header.name,
+                encoding: header.encoding,
+            }),
+            Record::Channel(c) => McapItem::Channel(ChannelRecord {
+                id: c.id,
+                schema_id: c.schema_id,
+                topic: c.topic,
+                message_encoding: c.message_encoding,
+            }),
+            Record::Message { header, data } => {
+                *out_bytes += data.len();
+                McapItem::Message(MessageRecord {
+                    channel_id: header.channel_id,
+                    sequence: header.sequence,
+                    log_time: header.log_time,
+                    publish_time: header.publish_time,
+                    data: data.into_owned(),
+                    offset,
+                })
+            }
+            _ => continue,
+        };
+        out.push_back(item);
+    }
+    Ok(())
+}
+
+/// Schemas, channels and per-channel message counts from the summary section, read with the
+/// crate's sans-io `SummaryReader`. `None` when the file has no (readable) summary.
+pub fn read_summary<R: Read + Seek>(src: &mut R) -> Option<mcap::Summary> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    let file_len = src.seek(SeekFrom::End(0)).ok()?;
+    let mut reader = SummaryReader::new_with_options(
+        SummaryReaderOptions::default()
+            .with_file_size(file_len)
+            .with_record_length_limit(64 << 20),
+    );
+    while let Some(event) = reader.next_event() {
+        match event.ok()? {
+            SummaryReadEvent::ReadRequest(n) => {
+                let n = n.min(1 << 20);
+                let read = src.read(reader.insert(n)).ok()?;
+                reader.notify_read(read);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let pos = src.seek(to).ok()?;
+                reader.notify_seeked(pos);
+            }
+        }
+    }
+    src.seek(SeekFrom::Start(0)).ok()?;
+    reader.finish()
+}

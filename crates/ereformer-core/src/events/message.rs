@@ -1,0 +1,315 @@
+//! Event message types and their fields (spec `event-formats.md` §1.5, §2.3, §2.4).
+//!
+//! Types are recognised by schema name only, whatever the schema encoding, in both the
+//! `pkg/Type` and `pkg/msg/Type` spellings; schema text is never parsed.
+
+use super::cdr::CdrReader;
+use super::error::DecodeError;
+use super::event::EventSink;
+use super::ros1::Ros1Reader;
+
+/// The message layouts the engine reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MessageKind {
+    /// `event_camera_msgs/EventPacket` and the legacy `event_array_msgs/EventArray`: an encoded
+    /// payload (§2.3).
+    EventPacket,
+    /// `dvs_msgs/EventArray` and `prophesee_event_msgs/EventArray`: an array of events (§2.4).
+    EventArray,
+}
+
+impl MessageKind {
+    /// Recognises a schema name (`pkg/Type` or `pkg/msg/Type`).
+    pub fn from_schema_name(name: &str) -> Option<Self> {
+        let (pkg, ty) = match name.trim().split('/').collect::<Vec<_>>().as_slice() {
+            [pkg, ty] => (*pkg, *ty),
+            [pkg, "msg", ty] => (*pkg, *ty),
+            _ => return None,
+        };
+        match (pkg, ty) {
+            ("event_camera_msgs", "EventPacket") | ("event_array_msgs", "EventArray") => {
+                Some(MessageKind::EventPacket)
+            }
+            ("dvs_msgs", "EventArray") | ("prophesee_event_msgs", "EventArray") => {
+                Some(MessageKind::EventArray)
+            }
+            _ => None,
+        }
+    }
+}
+
+/// Channel message encodings (§1.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Serialization {
+    Cdr,
+    Ros1,
+}
+
+impl Serialization {
+    pub fn from_message_encoding(enc: &str) -> Option<Self> {
+        match enc {
+            "cdr" => Some(Serialization::Cdr),
+            "ros1" => Some(Serialization::Ros1),
+            _ => None,
+        }
+    }
+}
+
+/// The fields of an EventPacket, borrowing the message bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EventPacket<'a> {
+    pub stamp_ns: i64,
+    pub frame_id: &'a str,
+    pub height: u32,
+    pub width: u32,
+    pub seq: u64,
+    pub time_base: u64,
+    pub encoding: &'a str,
+    pub is_bigendian: bool,
+    pub events: &'a [u8],
+}
+
+/// The header fields of an EventArray (its events go straight into a sink).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EventArrayHeader<'a> {
+    pub stamp_ns: i64,
+    pub frame_id: &'a str,
+    pub height: u32,
+    pub width: u32,
+}
+
+fn stamp_ns(sec: i64, nsec: u32) -> i64 {
+    sec.saturating_mul(1_000_000_000)
+        .saturating_add(nsec as i64)
+}
+
+/// Parses an EventPacket (§2.3) in either serialization.
+pub fn parse_event_packet(data: &[u8], ser: Serialization) -> Result<EventPacket<'_>, DecodeError> {
+    match ser {
+        Serialization::Cdr => {
+            let mut r = CdrReader::new(data)?;
+            let sec = r.i32("header.stamp.sec")?;
+            let nsec = r.u32("header.stamp.nanosec")?;
+            let frame_id = r.string("header.frame_id")?;
+            let height = r.u32("height")?;
+            let width = r.u32("width")?;
+            let seq = r.u64("seq")?;
+            let time_base = r.u64("time_base")?;
+            let encoding = r.string("encoding")?;
+            let is_bigendian = r.u8("is_bigendian")? != 0;
+            let events = r.byte_sequence("events")?;
+            Ok(EventPacket {
+                stamp_ns: stamp_ns(sec as i64, nsec),
+                frame_id,
+                height,
+                width,
+                seq,
+                time_base,
+                encoding,
+                is_bigendian,
+                events,
+            })
+        }
+        Serialization::Ros1 => {
+            let mut r = Ros1Reader::new(data);
+            let _seq = r.u32("header.seq")?;
+            let sec = r.u32("header.stamp.secs")?;
+            let nsec = r.u32("header.stamp.nsecs")?;
+            let frame_id = r.string("header.frame_id")?;
+            let height = r.u32("height")?;
+            let width = r.u32("width")?;
+            let seq = r.u64("seq")?;
+            let time_base = r.u64("time_base")?;
+            let encoding = r.string("encoding")?;
+            let is_bigendian = r.u8("is_bigendian")? != 0;
+            let events = r.byte_array("events")?;
+            Ok(EventPacket {
+                stamp_ns: stamp_ns(sec as i64, nsec),
+                frame_id,
+                height,
+                width,
+                seq,
+                time_base,
+                encoding,
+                is_bigendian,
+                events,
+            })
+        }
+    }
+}
+
+#[inline(always)]
+fn event_time_us(sec: i64, nsec: u32) -> i64 {
+    // §2.4: ts.sec * 10^6 + floor(ts.nsec / 1000).
+    sec * 1_000_000 + (nsec / 1000) as i64
+}
+
+/// Parses a dvs_msgs / prophesee_event_msgs EventArray (§2.4), pushing its events into `sink`
+/// (out-of-sensor events are counted in `sink.dropped`).
+pub fn parse_event_array<'a>(
+    data: &'a [u8],
+    ser: Serialization,
+    sink: &mut EventSink,
+) -> Result<EventArrayHeader<'a>, DecodeError> {
+    match ser {
+        Serialization::Cdr => {
+            let mut r = CdrReader::new(data)?;
+            let sec = r.i32("header.stamp.sec")?;
+            let nsec = r.u32("header.stamp.nanosec")?;
+            let frame_id = r.string("header.frame_id")?;
+            let height = r.u32("height")?;
+            let width = r.u32("width")?;
+            let n = r.sequence_len("events")?;
+            // Each element needs at least 13 bytes: reject a hostile count before reserving.
+            if n > r.remaining() / 13 + 1 {
+                return Err(DecodeError::Truncated {
+                    field: "events",
+                    at: r.position() + 4,
+                    need: n.saturating_mul(13),
+                    len: data.len(),
+                });
+            }
+            sink.events.reserve(n);
+            for _ in 0..n {
+                // Field by field with the running-offset rule: element 0 and the rest differ.
+                let x = r.u16("events[].x")?;
+                let y = r.u16("events[].y")?;
+                let s = r.i32("events[].ts.sec")?;
+                let ns = r.u32("events[].ts.nanosec")?;
+                let p = r.bool("events[].polarity")?;
+                sink.push_checked(
+                    event_time_us(s as i64, ns),
+                    x as u32,
+                    y as u32,
+                    p,
+                    width,
+                    height,
+                );
+            }
+            Ok(EventArrayHeader {
+                stamp_ns: stamp_ns(sec as i64, nsec),
+                frame_id,
+                height,
+                width,
+            })
+        }
+        Serialization::Ros1 => {
+            let mut r = Ros1Reader::new(data);
+            let _seq = r.u32("header.seq")?;
+            let sec = r.u32("header.stamp.secs")?;
+            let nsec = r.u32("header.stamp.nsecs")?;
+            let frame_id = r.string("header.frame_id")?;
+            let height = r.u32("height")?;
+            let width = r.u32("width")?;
+            let n = r.u32("events")? as usize;
+            let at = r.position();
+            let bytes = r.bytes(n.saturating_mul(13), "events")?;
+            sink.events.reserve(n);
+            for (i, e) in bytes.chunks_exact(13).enumerate() {
+                let x = u16::from_le_bytes([e[0], e[1]]);
+                let y = u16::from_le_bytes([e[2], e[3]]);
+                let s = u32::from_le_bytes([e[4], e[5], e[6], e[7]]);
+                let ns = u32::from_le_bytes([e[8], e[9], e[10], e[11]]);
+                let p = match e[12] {
+                    0 => false,
+                    1 => true,
+                    v => {
+                        return Err(DecodeError::Invalid {
+                            field: "events[].polarity",
+                            at: at + i * 13 + 12,
+                            reason: format!("bool byte is {v}, not 0 or 1"),
+                        })
+                    }
+                };
+                sink.push_checked(
+                    event_time_us(s as i64, ns),
+                    x as u32,
+                    y as u32,
+                    p,
+                    width,
+                    height,
+                );
+            }
+            Ok(EventArrayHeader {
+                stamp_ns: stamp_ns(sec as i64, nsec),
+                frame_id,
+                height,
+                width,
+            })
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recognises_both_spellings() {
+        use MessageKind::*;
+        assert_eq!(
+            MessageKind::from_schema_name("event_camera_msgs/msg/EventPacket"),
+            Some(EventPacket)
+        );
+        assert_eq!(
+            MessageKind::from_schema_name("event_camera_msgs/EventPacket"),
+            Some(EventPacket)
+        );
+        assert_eq!(
+            MessageKind::from_schema_name("event_array_msgs/msg/EventArray"),
+            Some(EventPacket)
+        );
+        assert_eq!(
+            MessageKind::from_schema_name("dvs_msgs/EventArray"),
+            Some(EventArray)
+        );
+        assert_eq!(
+            MessageKind::from_schema_name("prophesee_event_msgs/msg/EventArray"),
+            Some(EventArray)
+        );
+        assert_eq!(MessageKind::from_schema_name("sensor_msgs/msg/Image"), None);
+        assert_eq!(
+            MessageKind::from_schema_name("event_camera_msgs/srv/EventPacket"),
+            None
+        );
+    }
+
+    #[test]
+    fn cdr_event_packet_fields_follow_the_alignment_rule() {
+        // Offsets from the origin: frame_id "camera" (L=7) ends at 19, so height is padded to
+        // 20, width at 24, seq padded to 32, time_base at 40. (The spec's worked example says
+        // 16/20/24/32, which does not follow its own rule; the fixtures follow the rule.)
+        let mut o = Vec::new();
+        let pad = |o: &mut Vec<u8>, n: usize| {
+            while o.len() % n != 0 {
+                o.push(0xEE)
+            }
+        };
+        o.extend(5i32.to_le_bytes());
+        o.extend(6u32.to_le_bytes());
+        o.extend(7u32.to_le_bytes());
+        o.extend(b"camera\0");
+        pad(&mut o, 4);
+        assert_eq!(o.len(), 20);
+        o.extend(480u32.to_le_bytes());
+        o.extend(640u32.to_le_bytes());
+        pad(&mut o, 8);
+        assert_eq!(o.len(), 32);
+        o.extend(9u64.to_le_bytes());
+        o.extend(77u64.to_le_bytes());
+        o.extend(5u32.to_le_bytes());
+        o.extend(b"evt3\0");
+        o.push(0);
+        pad(&mut o, 4);
+        o.extend(2u32.to_le_bytes());
+        o.extend([1, 2]);
+        let mut d = vec![0u8, 1, 0, 0];
+        d.extend(o);
+        let p = parse_event_packet(&d, Serialization::Cdr).unwrap();
+        assert_eq!((p.width, p.height, p.seq, p.time_base), (640, 480, 9, 77));
+        assert_eq!(p.frame_id, "camera");
+        assert_eq!(p.encoding, "evt3");
+        assert_eq!(p.events, &[1, 2]);
+        assert_eq!(p.stamp_ns, 5_000_000_006);
+    }
+}

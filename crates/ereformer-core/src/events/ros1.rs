@@ -1,0 +1,117 @@
+//! ROS 1 serialization reader (spec `event-formats.md` §2.1): little-endian, no alignment.
+
+use super::error::DecodeError;
+
+/// A cursor over one ROS 1-serialised message.
+#[derive(Debug, Clone)]
+pub struct Ros1Reader<'a> {
+    buf: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Ros1Reader<'a> {
+    pub fn new(buf: &'a [u8]) -> Self {
+        Self { buf, pos: 0 }
+    }
+
+    pub fn position(&self) -> usize {
+        self.pos
+    }
+
+    #[inline(always)]
+    fn take(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], DecodeError> {
+        match self.pos.checked_add(n).filter(|&e| e <= self.buf.len()) {
+            Some(end) => {
+                let s = &self.buf[self.pos..end];
+                self.pos = end;
+                Ok(s)
+            }
+            None => Err(DecodeError::Truncated {
+                field,
+                at: self.pos,
+                need: n,
+                len: self.buf.len(),
+            }),
+        }
+    }
+
+    #[inline(always)]
+    pub fn u8(&mut self, field: &'static str) -> Result<u8, DecodeError> {
+        Ok(self.take(1, field)?[0])
+    }
+
+    /// A `bool`: 0 or 1, anything else is an error.
+    pub fn bool(&mut self, field: &'static str) -> Result<bool, DecodeError> {
+        let at = self.pos;
+        match self.u8(field)? {
+            0 => Ok(false),
+            1 => Ok(true),
+            v => Err(DecodeError::Invalid {
+                field,
+                at,
+                reason: format!("bool byte is {v}, not 0 or 1"),
+            }),
+        }
+    }
+
+    #[inline(always)]
+    pub fn u32(&mut self, field: &'static str) -> Result<u32, DecodeError> {
+        let b = self.take(4, field)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
+    #[inline(always)]
+    pub fn u64(&mut self, field: &'static str) -> Result<u64, DecodeError> {
+        let b = self.take(8, field)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(b);
+        Ok(u64::from_le_bytes(a))
+    }
+
+    /// A `string`: u32 length, then the bytes (no NUL).
+    pub fn string(&mut self, field: &'static str) -> Result<&'a str, DecodeError> {
+        let len = self.u32(field)? as usize;
+        let at = self.pos;
+        let bytes = self.take(len, field)?;
+        std::str::from_utf8(bytes).map_err(|e| DecodeError::Invalid {
+            field,
+            at,
+            reason: format!("not UTF-8: {e}"),
+        })
+    }
+
+    /// A `uint8[]`: u32 count, then the bytes.
+    pub fn byte_array(&mut self, field: &'static str) -> Result<&'a [u8], DecodeError> {
+        let len = self.u32(field)? as usize;
+        self.take(len, field)
+    }
+
+    /// `n` raw bytes (fixed-size records of an array).
+    pub fn bytes(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], DecodeError> {
+        self.take(n, field)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_without_padding() {
+        let mut d = vec![3u8];
+        d.extend(5u32.to_le_bytes());
+        d.extend(2u32.to_le_bytes());
+        d.extend(b"ab");
+        let mut r = Ros1Reader::new(&d);
+        assert_eq!(r.u8("a").unwrap(), 3);
+        assert_eq!(r.u32("b").unwrap(), 5);
+        assert_eq!(r.string("c").unwrap(), "ab");
+        assert!(r.u8("d").is_err());
+    }
+
+    #[test]
+    fn hostile_lengths_are_errors() {
+        let d = u32::MAX.to_le_bytes();
+        assert!(Ros1Reader::new(&d).byte_array("x").is_err());
+    }
+}
