@@ -70,7 +70,7 @@ fn stream_peak(bytes: &[u8], expect_events: u64) -> usize {
             .unwrap();
     let mut peak = 0;
     let mut events = 0;
-    for b in &mut r {
+    while let Some(b) = r.next() {
         events += b.unwrap().events.len() as u64;
         peak = peak.max(r.buffered_bytes());
     }
@@ -81,10 +81,16 @@ fn stream_peak(bytes: &[u8], expect_events: u64) -> usize {
 #[test]
 fn memory_is_bounded_by_the_largest_chunk_not_the_file() {
     let short = recording(40, 2000);
-    let long = recording(400, 2000);
-    assert!(long.len() > 5_000_000, "{} bytes", long.len());
+    let long = recording(800, 2000);
+    // 800 messages of 16 KiB payload: 12.8 MB of records in ~200 chunks (zstd makes the file
+    // itself smaller).
+    assert!(long.len() > 4_000_000, "{} bytes", long.len());
     let peak_short = stream_peak(&short, 40 * 2000);
-    let peak_long = stream_peak(&long, 400 * 2000);
+    let peak_long = stream_peak(&long, 800 * 2000);
+    eprintln!(
+        "peak held: {peak_short} bytes (40 messages), {peak_long} bytes (800 messages, {} byte file)",
+        long.len()
+    );
     // One message is 16 KiB of payload, a chunk ~64 KiB uncompressed (plus one message).
     assert!(
         peak_long < 512 * 1024,
