@@ -25,13 +25,25 @@ fn tensors(c: &mut Criterion) {
     let bin = bins.iter().max_by_key(|b| b.events.len()).unwrap().clone();
     let mut g = c.benchmark_group("tensor");
     g.throughput(Throughput::Elements(bin.events.len() as u64));
-    for repr in ["frame", "histogram", "voxel:5", "time_surface"] {
+    for (repr, normalize) in [
+        ("frame", true),
+        ("histogram", true),
+        ("voxel:5", false),
+        ("voxel:5", true),
+        ("time_surface", true),
+    ] {
         let opts = TensorOptions {
             crop: Some(Crop::MVSEC),
+            normalize_voxel: normalize,
             ..Default::default()
         };
+        let label = match (repr, normalize) {
+            ("voxel:5", false) => "voxel:5 raw".to_string(),
+            ("voxel:5", true) => "voxel:5 normalised".to_string(),
+            _ => repr.to_string(),
+        };
         let mut b = TensorBuilder::new(repr.parse().unwrap(), (346, 260), opts).unwrap();
-        g.bench_function(repr, |bench| bench.iter(|| b.build(&bin)));
+        g.bench_function(label, |bench| bench.iter(|| b.build(&bin)));
     }
     g.finish();
     let mut g = c.benchmark_group("binning");

@@ -227,3 +227,56 @@ impl TopicDecoder {
         Ok(batch)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cand(topic: &str, schema: &str, n: u64) -> TopicCandidate {
+        TopicCandidate {
+            meta: TopicMeta {
+                topic: topic.into(),
+                schema: schema.into(),
+                schema_encoding: "ros2msg".into(),
+                message_encoding: "cdr".into(),
+            },
+            messages: Some(n),
+        }
+    }
+
+    #[test]
+    fn selection_is_automatic_only_with_one_event_topic() {
+        let f = Path::new("f.mcap");
+        let one = [
+            cand("/imu", "sensor_msgs/msg/Imu", 9),
+            cand("/ev", "dvs_msgs/msg/EventArray", 3),
+        ];
+        assert_eq!(select_topic(f, &one, None).unwrap().topic, "/ev");
+        let two = [
+            one[0].clone(),
+            one[1].clone(),
+            cand("/ev2", "event_camera_msgs/EventPacket", 4),
+        ];
+        let e = select_topic(f, &two, None).unwrap_err();
+        assert_eq!(e.kind(), "ambiguous_topic");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("/ev (dvs_msgs/msg/EventArray, 3 messages)"),
+            "{msg}"
+        );
+        assert!(
+            msg.contains("/ev2 (event_camera_msgs/EventPacket, 4 messages)"),
+            "{msg}"
+        );
+        assert!(!msg.contains("/imu"), "{msg}");
+        assert_eq!(select_topic(f, &two, Some("/ev2")).unwrap().topic, "/ev2");
+        assert_eq!(
+            select_topic(f, &two, Some("/imu")).unwrap_err().kind(),
+            "unsupported_schema"
+        );
+        assert_eq!(
+            select_topic(f, &one[..1], None).unwrap_err().kind(),
+            "unsupported_schema"
+        );
+    }
+}

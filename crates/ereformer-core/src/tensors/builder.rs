@@ -118,6 +118,8 @@ impl TensorBuilder {
                 self.opts.histogram_normalize,
             ),
             Representation::Voxel { bins } => {
+                // Normalised at full sensor size, then cropped: the reference normalises the
+                // loaded full-size grid before its crop (spec §3.3, §4).
                 let mut v = build_voxel(&bin.events, bins, w, h);
                 if self.opts.normalize_voxel {
                     normalize_voxel(&mut v);

@@ -53,8 +53,22 @@ pub fn build_voxel(events: &[Event], bins: usize, width: usize, height: usize) -
 /// that are zero stay 0; if there are none or `std == 0` the tensor is returned unchanged
 /// (the reference's quirk).
 pub fn normalize_voxel(t: &mut Array3<f32>) {
+    match t.as_slice_mut() {
+        Some(cells) => normalize_cells(cells),
+        // Not contiguous (never the case for tensors built here): normalise a copy.
+        None => {
+            let mut cells: Vec<f32> = t.iter().copied().collect();
+            normalize_cells(&mut cells);
+            for (v, n) in t.iter_mut().zip(cells) {
+                *v = n;
+            }
+        }
+    }
+}
+
+fn normalize_cells(cells: &mut [f32]) {
     let (mut n, mut sum) = (0u64, 0.0f64);
-    for &v in t.iter() {
+    for &v in cells.iter() {
         if v != 0.0 {
             n += 1;
             sum += v as f64;
@@ -65,7 +79,7 @@ pub fn normalize_voxel(t: &mut Array3<f32>) {
     }
     let mean = sum / n as f64;
     let mut var = 0.0f64;
-    for &v in t.iter() {
+    for &v in cells.iter() {
         if v != 0.0 {
             let d = v as f64 - mean;
             var += d * d;
@@ -75,9 +89,12 @@ pub fn normalize_voxel(t: &mut Array3<f32>) {
     if !(std > 0.0) {
         return;
     }
-    for v in t.iter_mut() {
+    // Multiplying by 1/std differs from dividing by at most 1 ulp in f64, far below the f32
+    // result's precision.
+    let inv = 1.0 / std;
+    for v in cells.iter_mut() {
         if *v != 0.0 {
-            *v = ((*v as f64 - mean) / std) as f32;
+            *v = ((*v as f64 - mean) * inv) as f32;
         }
     }
 }
