@@ -183,7 +183,7 @@ impl<I: Iterator<Item = BatchResult>> Binner<I> {
         };
         let (start_us, end_us) = match self.cfg.mode {
             BinningMode::Count { .. } => match (b.events.first(), b.events.last()) {
-                (Some(f), Some(l)) => (f.t, l.t + 1),
+                (Some(f), Some(l)) => (f.t, l.t.saturating_add(1)),
                 _ => (b.start, b.end),
             },
             _ => (b.start, b.end),
@@ -324,7 +324,7 @@ impl<I: Iterator<Item = BatchResult>> Binner<I> {
                     (Some(o), Some(b)) => (o, b.k),
                     _ => return Step::Consumed,
                 };
-                let kk = (ev.t - o).div_euclid(d) as u64;
+                let kk = ev.t.saturating_sub(o).div_euclid(d) as u64;
                 if kk <= k {
                     self.push(ev);
                     return Step::Consumed;
@@ -340,7 +340,7 @@ impl<I: Iterator<Item = BatchResult>> Binner<I> {
             }
             BinningMode::Count { n } => {
                 if self.open.is_none() {
-                    let b = self.open_bin(0, ev.t, ev.t + 1);
+                    let b = self.open_bin(0, ev.t, ev.t.saturating_add(1));
                     self.open = Some(b);
                 }
                 self.push(ev);

@@ -398,6 +398,17 @@ impl<R: Read> McapReader<R> {
                 source: e,
             })?;
         if (got as u64) < length {
+            // A stream whose last bytes are the magic was complete: the length is corrupt.
+            if self.end.file_len.is_none() && self.body.ends_with(MAGIC) {
+                return Err(EventsError::RecordLengthOutOfBounds {
+                    file: self.file.clone(),
+                    offset,
+                    opcode,
+                    length,
+                    available: got as u64,
+                    limit: "the end of the stream",
+                });
+            }
             self.truncated(offset);
             return Ok(None);
         }
@@ -648,4 +659,90 @@ pub fn read_summary<R: Read + Seek>(src: &mut R) -> Option<mcap::Summary> {
     }
     src.seek(SeekFrom::Start(0)).ok()?;
     reader.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Magic, one Schema record, then whatever `tail` is.
+    fn file_with(tail: &[u8]) -> Vec<u8> {
+        let mut body = Vec::new();
+        body.extend(1u16.to_le_bytes());
+        for s in ["dvs_msgs/EventArray", "ros1msg"] {
+            body.extend((s.len() as u32).to_le_bytes());
+            body.extend(s.as_bytes());
+        }
+        body.extend(0u32.to_le_bytes());
+        let mut f = MAGIC.to_vec();
+        f.push(op::SCHEMA);
+        f.extend((body.len() as u64).to_le_bytes());
+        f.extend(body);
+        f.extend(tail);
+        f
+    }
+
+    fn drain(bytes: &[u8], end: FileEnd) -> (Vec<McapItem>, Result<(), EventsError>, Vec<Warning>) {
+        let mut r = McapReader::with_end(bytes, Path::new("t.mcap"), end, McapOptions::default());
+        let mut items = Vec::new();
+        loop {
+            match r.next_item() {
+                Ok(Some(i)) => items.push(i),
+                Ok(None) => return (items, Ok(()), r.take_warnings()),
+                Err(e) => return (items, Err(e), r.take_warnings()),
+            }
+        }
+    }
+
+    #[test]
+    fn cut_record_is_a_truncation_but_a_long_length_before_the_magic_is_corrupt() {
+        // A Message record declaring 100 bytes with 10 present, no end magic: truncated.
+        let mut tail = vec![op::MESSAGE];
+        tail.extend(100u64.to_le_bytes());
+        tail.extend([0u8; 10]);
+        let f = file_with(&tail);
+        let (items, res, warnings) = drain(&f, FileEnd::default());
+        assert!(res.is_ok());
+        assert_eq!(items.len(), 1);
+        assert!(
+            matches!(warnings[..], [Warning::Truncated { offset, .. }] if offset == f.len() as u64 - 19)
+        );
+        // The same with the magic after it: a corrupt length, in a stream and in a file.
+        let mut tail2 = tail.clone();
+        tail2.extend(MAGIC);
+        let f = file_with(&tail2);
+        let (_, res, _) = drain(&f, FileEnd::default());
+        assert_eq!(res.unwrap_err().kind(), "record_length_out_of_bounds");
+        let end = FileEnd::probe(&mut std::io::Cursor::new(&f)).unwrap();
+        assert!(end.ends_with_magic);
+        let (_, res, _) = drain(&f, end);
+        let e = res.unwrap_err();
+        assert_eq!(e.offset(), Some(f.len() as u64 - 27));
+        // Fewer than 9 bytes left: truncated too.
+        let f = file_with(&[op::MESSAGE, 1, 2]);
+        let (_, res, warnings) = drain(&f, FileEnd::default());
+        assert!(res.is_ok() && matches!(warnings[..], [Warning::Truncated { .. }]));
+    }
+
+    #[test]
+    fn hostile_chunk_sizes_are_rejected_before_allocating() {
+        let mut chunk = Vec::new();
+        chunk.extend(0u64.to_le_bytes());
+        chunk.extend(0u64.to_le_bytes());
+        chunk.extend((1u64 << 62).to_le_bytes());
+        chunk.extend(0u32.to_le_bytes());
+        chunk.extend(4u32.to_le_bytes());
+        chunk.extend(b"zstd");
+        chunk.extend(4u64.to_le_bytes());
+        chunk.extend([1, 2, 3, 4]);
+        let mut tail = vec![op::CHUNK];
+        tail.extend((chunk.len() as u64).to_le_bytes());
+        tail.extend(chunk);
+        let f = file_with(&tail);
+        let (_, res, _) = drain(&f, FileEnd::default());
+        assert_eq!(
+            res.unwrap_err().kind(),
+            "chunk_uncompressed_size_out_of_bounds"
+        );
+    }
 }

@@ -281,7 +281,7 @@ mod tests {
         // 16/20/24/32, which does not follow its own rule; the fixtures follow the rule.)
         let mut o = Vec::new();
         let pad = |o: &mut Vec<u8>, n: usize| {
-            while o.len() % n != 0 {
+            while !o.len().is_multiple_of(n) {
                 o.push(0xEE)
             }
         };

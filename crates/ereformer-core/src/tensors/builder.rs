@@ -64,7 +64,7 @@ impl TensorBuilder {
                 return Err(TensorsError::Option(format!("resize to {h}x{w}")));
             }
         }
-        if !(opts.time_surface_tau_us > 0.0) {
+        if opts.time_surface_tau_us.is_nan() || opts.time_surface_tau_us <= 0.0 {
             return Err(TensorsError::Option(format!(
                 "time surface tau must be > 0 µs, got {}",
                 opts.time_surface_tau_us

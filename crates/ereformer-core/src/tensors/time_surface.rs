@@ -44,7 +44,7 @@ impl TimeSurface {
             .last
             .iter()
             .map(|l| match l {
-                Some(t) => (-((t_ref - t) as f64) / tau_us).exp() as f32,
+                Some(t) => (-(t_ref.saturating_sub(*t) as f64) / tau_us).exp() as f32,
                 None => 0.0,
             })
             .collect();

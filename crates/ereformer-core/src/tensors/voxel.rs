@@ -27,7 +27,7 @@ pub fn build_voxel(events: &[Event], bins: usize, width: usize, height: usize) -
             // In f64, in the reference's order: ((B-1) * (t - t_first)) / ΔT.
             let tau = (scale * (e.t.wrapping_sub(t_first) as f64)) / dt;
             // Events are never unsorted here (binning rule 2), so τ >= 0.
-            if !(tau >= 0.0) {
+            if tau.is_nan() || tau < 0.0 {
                 continue;
             }
             let i = tau.trunc();
@@ -86,7 +86,7 @@ fn normalize_cells(cells: &mut [f32]) {
         }
     }
     let std = (var / n as f64).sqrt();
-    if !(std > 0.0) {
+    if std.is_nan() || std <= 0.0 {
         return;
     }
     // Multiplying by 1/std differs from dividing by at most 1 ulp in f64, far below the f32
