@@ -23,6 +23,8 @@ enum Command {
     Predict(commands::predict::PredictArgs),
     /// Score predicted depth against ground truth with the reference's metrics.
     Eval(commands::eval::EvalArgs),
+    /// Topics, message types, event counts, sensor size and time span of a recording.
+    Info(commands::info::InfoArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -33,6 +35,7 @@ fn main() -> std::process::ExitCode {
         Command::Init(args) => commands::init::run(args),
         Command::Predict(args) => commands::predict::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Info(args) => commands::info::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

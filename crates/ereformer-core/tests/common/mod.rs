@@ -1,12 +1,16 @@
-//! Helpers shared by the integration tests: where `shared/` is, and golden tensors.
+//! Test helpers shared by the integration tests: where `shared/` (specs, fixtures, golden data)
+//! lies relative to the repository.
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-/// `shared/` beside the repository root (CI and developers have it; users do not).
+/// `shared/` beside the repository root (`../shared` from it), or `$EREFORMER_SHARED`.
 pub fn shared_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
+    if let Some(dir) = std::env::var_os("EREFORMER_SHARED") {
+        return PathBuf::from(dir);
+    }
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared"))
 }
 
 pub fn fixture(name: &str) -> PathBuf {
