@@ -17,6 +17,8 @@ enum Command {
     Bench(commands::bench::BenchArgs),
     /// Convert a checkpoint to safetensors (with its configuration in the metadata).
     Convert(commands::convert::ConvertArgs),
+    /// Estimate depth from an event recording (the main job).
+    Infer(commands::infer::InferArgs),
     /// Write untrained, seeded weights for a preset.
     Init(commands::init::InitArgs),
     /// Run the network over a .npy stack of event tensors.
@@ -32,6 +34,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Bench(args) => commands::bench::run(args),
         Command::Convert(args) => commands::convert::run(args),
+        Command::Infer(args) => commands::infer::run(args),
         Command::Init(args) => commands::init::run(args),
         Command::Predict(args) => commands::predict::run(args),
         Command::Eval(args) => commands::eval::run(args),

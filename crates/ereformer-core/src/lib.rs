@@ -16,5 +16,6 @@ pub mod eval;
 pub mod events;
 pub mod model;
 pub mod output;
+pub mod pipeline;
 pub mod tensors;
 pub mod weights;

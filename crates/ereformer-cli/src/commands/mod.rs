@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod convert;
 pub mod eval;
+pub mod infer;
 pub mod info;
 pub mod init;
 pub mod predict;
