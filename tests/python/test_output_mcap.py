@@ -8,6 +8,7 @@ it with the `.npy` copy of the frame the example writes beside it.
     pytest tests/python/test_output_mcap.py
 """
 
+import inspect
 import os
 import pathlib
 import subprocess
@@ -83,6 +84,18 @@ def test_metres_and_preview(outdir):
         assert (rgb[nan] == 0).all()
         lum = rgb.astype(int).sum(axis=2)
         assert lum[1, 0] > lum[11, 13]
+
+
+def test_seek_by_time(outdir):
+    """The summary's chunk and message indexes let a reader start in the middle."""
+    _, stamps = expected_frames(outdir)
+    with open(outdir / "depth.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        # `starting_at` replaced `start_time` in mcap 1.3; accept either.
+        params = inspect.signature(reader.iter_decoded_messages).parameters
+        start = {"starting_at" if "starting_at" in params else "start_time": stamps[2]}
+        later = list(reader.iter_decoded_messages(topics=["/cam/depth"], **start))
+    assert [m.log_time for _, _, m, _ in later] == stamps[2:]
 
 
 def test_millimetres(outdir):

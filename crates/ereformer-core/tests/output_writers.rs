@@ -365,3 +365,35 @@ fn units_a_format_cannot_store_are_refused() {
     assert!(matches!(create(&config), Err(OutputError::Units { .. })));
     assert!(listing(dir.path()).is_empty());
 }
+
+#[test]
+fn folder_outputs_refuse_a_repeated_index() {
+    let dir = tempfile::tempdir().unwrap();
+    for format in [
+        OutputFormat::Npy,
+        OutputFormat::Png16,
+        OutputFormat::Preview,
+    ] {
+        let mut w = create(&OutputConfig::new(
+            dir.path().join(format!("{format:?}")),
+            format,
+        ))
+        .unwrap();
+        let f = &frames()[0];
+        w.write(f).unwrap();
+        let err = w.write(f).unwrap_err();
+        assert!(
+            matches!(err, OutputError::DuplicateIndex { index: 0, .. }),
+            "{err}"
+        );
+    }
+    // An MCAP stream may repeat an index (it only sets the sequence number).
+    let mut w = create(&OutputConfig::new(
+        dir.path().join("x.mcap"),
+        OutputFormat::Mcap,
+    ))
+    .unwrap();
+    w.write(&frames()[0]).unwrap();
+    w.write(&frames()[0]).unwrap();
+    assert_eq!(w.finish().unwrap().frames, 2);
+}

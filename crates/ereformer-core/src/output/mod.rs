@@ -158,6 +158,8 @@ pub enum OutputError {
         got: Vec<usize>,
         want: Vec<usize>,
     },
+    #[error("{path}: frame index {index} written twice")]
+    DuplicateIndex { path: PathBuf, index: u64 },
     #[error("frame {index}: a {height}x{width} image does not fit the message or file format")]
     TooLarge {
         index: u64,
@@ -240,12 +242,30 @@ pub fn metres_to_millimetres(d: f32) -> u16 {
 #[derive(Debug, Default)]
 pub(crate) struct Progress {
     frames: u64,
+    /// Indexes written, for folder outputs where an index names a file.
+    indexes: std::collections::BTreeSet<u64>,
     first_stamp_ns: Option<u64>,
     last_stamp_ns: Option<u64>,
     timestamps: String,
 }
 
 impl Progress {
+    /// Folder outputs: a second frame with the same index would silently replace the first.
+    pub(crate) fn claim_index(
+        &mut self,
+        frame: &DepthFrame,
+        path: &Path,
+    ) -> Result<(), OutputError> {
+        if self.indexes.insert(frame.index) {
+            Ok(())
+        } else {
+            Err(OutputError::DuplicateIndex {
+                path: path.to_owned(),
+                index: frame.index,
+            })
+        }
+    }
+
     pub(crate) fn record(&mut self, frame: &DepthFrame) {
         self.frames += 1;
         self.first_stamp_ns.get_or_insert(frame.stamp_ns);

@@ -39,6 +39,7 @@ impl NpyWriter {
 impl DepthWriter for NpyWriter {
     fn write(&mut self, frame: &DepthFrame) -> Result<(), OutputError> {
         check_shapes(frame)?;
+        self.progress.claim_index(frame, &self.config.path)?;
         let path = self.dir.path().join(frame_file_name(frame.index, "npy"));
         let file = File::create(&path).map_err(|source| OutputError::Io {
             path: path.clone(),

@@ -12,6 +12,7 @@ use super::{
 /// A folder of 16-bit millimetre PNG.
 pub struct Png16Writer {
     dir: PartialDir,
+    path: std::path::PathBuf,
     progress: Progress,
 }
 
@@ -20,6 +21,7 @@ impl Png16Writer {
         check_units(config, &[DepthUnits::Millimetres])?;
         Ok(Self {
             dir: PartialDir::create(&config.path, config.force)?,
+            path: config.path.clone(),
             progress: Progress::default(),
         })
     }
@@ -28,6 +30,7 @@ impl Png16Writer {
 impl DepthWriter for Png16Writer {
     fn write(&mut self, frame: &DepthFrame) -> Result<(), OutputError> {
         check_shapes(frame)?;
+        self.progress.claim_index(frame, &self.path)?;
         let (h, w) = frame.dims();
         // PNG stores 16-bit samples big-endian.
         let data: Vec<u8> = frame

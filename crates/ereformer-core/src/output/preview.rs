@@ -152,6 +152,23 @@ pub fn colorize_events(events: ArrayView3<f32>) -> RgbImage {
     img
 }
 
+/// The network's `frame` input (`[3, H, W]` in [0, 1], BGR as the reference loads its PNG
+/// with OpenCV) back to an RGB image.
+pub fn colorize_bgr_frame(frame: ArrayView3<f32>) -> RgbImage {
+    let (c, h, w) = frame.dim();
+    let mut img = RgbImage::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let i = (y * w + x) * 3;
+            for (k, ch) in [2usize, 1, 0].into_iter().enumerate() {
+                let v = if ch < c { frame[[ch, y, x]] } else { 0.0 };
+                img.data[i + k] = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+            }
+        }
+    }
+    img
+}
+
 /// Panels left to right, tops aligned; shorter panels are padded with black below.
 pub fn side_by_side(panels: &[RgbImage]) -> RgbImage {
     let width = panels.iter().map(|p| p.width).sum();
@@ -242,6 +259,7 @@ impl PreviewWriter {
 impl DepthWriter for PreviewWriter {
     fn write(&mut self, frame: &DepthFrame) -> Result<(), OutputError> {
         check_shapes(frame)?;
+        self.progress.claim_index(frame, &self.config.path)?;
         let img = compose(frame, &self.config.preview_style, self.config.side_by_side);
         let path = self.dir.path().join(frame_file_name(frame.index, "png"));
         write_png_rgb(&path, &img)?;
@@ -279,6 +297,9 @@ mod tests {
         ev[[0, 0, 0]] = 2.0;
         ev[[1, 0, 1]] = 1.0;
         let e = colorize_events(ev.view());
+        let mut bgr = Array3::<f32>::zeros((3, 1, 1));
+        bgr[[0, 0, 0]] = 1.0; // blue in BGR
+        assert_eq!(colorize_bgr_frame(bgr.view()).pixel(0, 0), [0, 0, 255]);
         assert_eq!(e.pixel(0, 0), [255, 0, 0]);
         assert_eq!(e.pixel(1, 0), [0, 0, 255]);
         assert_eq!(e.pixel(0, 1), [255, 255, 255]);
