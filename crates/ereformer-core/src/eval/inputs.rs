@@ -126,14 +126,15 @@ pub fn evaluate_npy_folders(
     for (p, t) in pair_npy_folders(pred_dir, target_dir)? {
         let pred = read_npy_map(&p)?;
         let target = read_npy_map(&t)?;
-        ev.add_frame(pred.view(), target.view())
-            .map_err(|e| match e {
-                EvalError::ShapeMismatch { pred, target, .. } => EvalError::Npy {
-                    path: p.clone(),
-                    reason: format!("shape {pred:?} differs from {} {target:?}", t.display()),
-                },
-                other => other,
-            })?;
+        if pred.dim() != target.dim() {
+            return Err(EvalError::PairShape {
+                pred: p,
+                pred_shape: pred.dim(),
+                target: t,
+                target_shape: target.dim(),
+            });
+        }
+        ev.add_frame(pred.view(), target.view())?;
     }
     Ok(ev.finish())
 }

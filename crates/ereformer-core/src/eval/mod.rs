@@ -37,7 +37,9 @@ pub enum Units {
     #[default]
     Normalized,
     /// Metres. The target is first normalised as the reference loader would (`prepare_depth`),
-    /// so its validity mask is the reference's; the prediction is used as given.
+    /// so its validity mask is the reference's; the prediction is used as given. Missing depth
+    /// must be NaN: like the reference, a target of 0 m (or anything under 1.97 m) counts as
+    /// the nearest depth, 1.97 m.
     Metres,
 }
 
@@ -105,6 +107,13 @@ pub enum EvalError {
     },
     #[error("{path}: not a float32/float64 .npy: {reason}")]
     Npy { path: PathBuf, reason: String },
+    #[error("{pred}: shape {pred_shape:?} differs from {target} {target_shape:?}")]
+    PairShape {
+        pred: PathBuf,
+        pred_shape: (usize, usize),
+        target: PathBuf,
+        target_shape: (usize, usize),
+    },
     #[error("{path}: shape {shape:?} is not [H, W] or [1, H, W]")]
     NpyShape { path: PathBuf, shape: Vec<usize> },
     #[error("{path}: no .npy files")]
