@@ -53,8 +53,11 @@ fn ros1_image(stamp_ns: u64, depth: &Array2<f32>) -> Vec<u8> {
 
 fn write_ground_truth(path: &Path, n: u64) {
     let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    // Uncompressed small chunks, so that a cut-off copy still holds complete chunks.
     let mut w = mcap::WriteOptions::new()
         .profile("ros1")
+        .compression(None)
+        .chunk_size(Some(512))
         .create(file)
         .unwrap();
     let schema = w
@@ -168,4 +171,30 @@ fn topic_errors_name_the_file() {
     let msg = err.to_string();
     assert!(msg.contains("gt.mcap") && msg.contains("/nope"), "{msg}");
     assert_eq!(pair_by_stamp(&[5], &[5], 0), vec![(0, 0)]);
+}
+
+#[test]
+fn cut_off_ground_truth_is_evaluated_up_to_the_cut() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.mcap");
+    write_ground_truth(&gt, 6);
+    let bytes = std::fs::read(&gt).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
+
+    let pred = dir.path().join("pred.mcap");
+    let mut w = create(&OutputConfig::new(&pred, OutputFormat::Mcap)).unwrap();
+    for k in 0..6u64 {
+        w.write(&DepthFrame::new(k, T0 + k * PERIOD, prediction(k)))
+            .unwrap();
+    }
+    w.finish().unwrap();
+    let out = evaluate_mcaps(&pred, &cut, &McapPairing::default(), EvalConfig::default()).unwrap();
+    assert!(out.target_truncated && !out.pred_truncated);
+    assert!(
+        out.target_count > 0 && out.target_count < 6,
+        "{}",
+        out.target_count
+    );
+    assert_eq!(out.paired, out.target_count);
 }

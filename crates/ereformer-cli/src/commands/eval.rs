@@ -105,6 +105,17 @@ pub fn run(args: EvalArgs) -> Result<()> {
                         args.target.display()
                     )
                 })?;
+            for (truncated, path) in [
+                (out.pred_truncated, &args.pred),
+                (out.target_truncated, &args.target),
+            ] {
+                if truncated {
+                    eprintln!(
+                        "warning: {} is cut off; evaluated the messages before the cut",
+                        path.display()
+                    );
+                }
+            }
             if !args.json {
                 println!(
                     "paired {} of {} predictions ({}) with {} targets ({}) within {} ms",

@@ -154,6 +154,9 @@ struct McapStream {
     reader: LinearReader,
     schemas: HashMap<u16, String>,
     channels: HashMap<u16, ChannelInfo>,
+    /// The file ended inside a record (a recording cut off): every complete message before
+    /// the cut was yielded, as the event reader does (`event-formats.md` §1.4).
+    truncated: bool,
 }
 
 /// One message of a stream.
@@ -174,6 +177,7 @@ impl McapStream {
             reader: LinearReader::new(),
             schemas: HashMap::new(),
             channels: HashMap::new(),
+            truncated: false,
         })
     }
 
@@ -192,6 +196,10 @@ impl McapStream {
         loop {
             let event = match self.reader.next_event() {
                 None => return Ok(None),
+                Some(Err(mcap::McapError::UnexpectedEof)) => {
+                    self.truncated = true;
+                    return Ok(None);
+                }
                 Some(Err(e)) => return Err(self.err(e)),
                 Some(Ok(ev)) => ev,
             };
@@ -282,6 +290,8 @@ fn decode_image<'a>(
 pub struct DepthTopic {
     pub topic: String,
     pub stamps_ns: Vec<u64>,
+    /// The file is cut off; `stamps_ns` holds the messages before the cut.
+    pub truncated: bool,
 }
 
 /// MVSEC's ground-truth depth topic, preferred when a file has several depth topics.
@@ -328,6 +338,7 @@ pub fn scan_depth_topic(path: &Path, topic: Option<&str>) -> Result<DepthTopic, 
     Ok(DepthTopic {
         topic: chosen,
         stamps_ns,
+        truncated: stream.truncated,
     })
 }
 
@@ -383,6 +394,9 @@ pub struct McapEvaluation {
     pub target_count: usize,
     /// Predictions paired with a target (each a frame of `metrics`).
     pub paired: usize,
+    /// Either file was cut off (evaluated up to the cut).
+    pub pred_truncated: bool,
+    pub target_truncated: bool,
 }
 
 /// Scores a prediction MCAP against a ground-truth MCAP. Depth comes in metres from both
@@ -465,6 +479,8 @@ pub fn evaluate_mcaps(
         pred_count: pred.stamps_ns.len(),
         target_count: target.stamps_ns.len(),
         paired: pairs.len(),
+        pred_truncated: pred.truncated,
+        target_truncated: target.truncated,
     })
 }
 
