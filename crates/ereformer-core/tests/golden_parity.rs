@@ -97,3 +97,23 @@ fn pth_checkpoint_matches_golden_64x96() {
 fn safetensors_checkpoint_matches_golden_64x96() {
     check_run("tiny.safetensors", "tiny.golden64x96.safetensors", 2);
 }
+
+/// The same parity on burn's wgpu backend (in CI on Mesa's lavapipe CPU Vulkan driver).
+#[cfg(feature = "wgpu")]
+mod wgpu {
+    use super::*;
+
+    fn device() -> Device {
+        Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
+    }
+
+    #[test]
+    fn wgpu_matches_golden_48x80() {
+        check_run_on("tiny.pth.tar", "tiny.golden.safetensors", 3, &device());
+    }
+
+    #[test]
+    fn wgpu_matches_golden_64x96() {
+        check_run_on("tiny.safetensors", "tiny.golden64x96.safetensors", 2, &device());
+    }
+}
