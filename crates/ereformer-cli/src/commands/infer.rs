@@ -327,3 +327,29 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn offsets_take_seconds_or_units() {
+        assert_eq!(parse_offset("1.5").unwrap().us, 1_500_000);
+        assert_eq!(parse_offset("1.5s").unwrap().us, 1_500_000);
+        assert_eq!(parse_offset("200ms").unwrap().us, 200_000);
+        assert_eq!(parse_offset("1500000us").unwrap().us, 1_500_000);
+        assert!(parse_offset("-1").is_err());
+        assert!(parse_offset("soon").is_err());
+    }
+
+    #[test]
+    fn crops_and_sizes_parse() {
+        assert_eq!(parse_crop("mvsec").unwrap(), Crop::MVSEC);
+        let c = parse_crop("33..257,121..345").unwrap();
+        assert_eq!((c.row0, c.col0, c.height, c.width), (33, 121, 224, 224));
+        assert!(parse_crop("10..5,0..3").is_err());
+        assert!(parse_crop("0..3").is_err());
+        assert_eq!(parse_size("224x320").unwrap(), (224, 320));
+        assert!(parse_size("0x3").is_err());
+    }
+}

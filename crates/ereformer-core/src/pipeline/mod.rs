@@ -345,3 +345,16 @@ pub fn run(
         warnings,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_topic_sits_beside_the_event_topic() {
+        assert_eq!(depth_topic_for("/dvs/events"), "/dvs/depth");
+        assert_eq!(depth_topic_for("/davis/left/events"), "/davis/left/depth");
+        assert_eq!(depth_topic_for("/events"), "/depth");
+        assert_eq!(depth_topic_for("events"), "/depth");
+    }
+}
