@@ -51,6 +51,18 @@ fn bench_file(c: &mut Criterion, label: &str, name: &str) {
         .iter()
         .map(|m| probe.decode(m).unwrap().events.len() as u64)
         .sum();
+    let bytes: u64 = msgs.iter().map(|m| m.data.len() as u64).sum();
+    let mut g = c.benchmark_group("decode_bytes");
+    g.throughput(Throughput::Bytes(bytes));
+    g.bench_function(label, |b| {
+        b.iter(|| {
+            let mut d = TopicDecoder::new(&file, meta.clone()).unwrap();
+            msgs.iter()
+                .map(|m| d.decode(m).unwrap().events.len())
+                .sum::<usize>()
+        })
+    });
+    g.finish();
     let mut g = c.benchmark_group("decode");
     g.throughput(Throughput::Elements(events));
     g.bench_function(label, |b| {

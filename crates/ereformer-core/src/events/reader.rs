@@ -133,14 +133,18 @@ fn scan_topics<R: Read>(
 /// Memory stays bounded by the largest chunk whatever the file length. Errors carry the file,
 /// offset and topic; after an error the iterator ends.
 ///
-/// ```no_run
+/// ```
 /// use ereformer_core::events::{EventReader, ReaderOptions};
-/// let mut reader = EventReader::open("rec.mcap".as_ref(), ReaderOptions::default())?;
+/// # let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/fixtures/evt3_vga_cdr.mcap"));
+/// # if !path.exists() { return Ok(()); }
+/// let mut reader = EventReader::open(path, ReaderOptions::default())?;
+/// assert_eq!(reader.sensor_size()?, Some((640, 480)));
 /// let mut n = 0;
 /// for batch in &mut reader {
 ///     n += batch?.events.len();
 /// }
-/// println!("{n} events on {}", reader.topic().topic);
+/// assert_eq!(n, 65_998);
+/// assert_eq!(reader.topic().topic, "/event_camera/events");
 /// # Ok::<(), ereformer_core::events::EventsError>(())
 /// ```
 pub struct EventReader<R> {
