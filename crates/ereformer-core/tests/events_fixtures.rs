@@ -355,3 +355,34 @@ fn lenient_mode_skips_and_counts_damaged_chunks() {
             .any(|w| matches!(w, Warning::SkippedChunk { .. })));
     }
 }
+
+#[test]
+fn summaries_are_read_where_files_have_them() {
+    use ereformer_core::events::mcap_reader::{read_summary, FileEnd};
+    let exp = expected();
+    for (name, e) in exp["files"].as_object().unwrap() {
+        if e["outcome"] != "ok" {
+            continue;
+        }
+        let mut f = std::fs::File::open(common::fixture(name)).unwrap();
+        let end = FileEnd::probe(&mut f).unwrap();
+        let summary = read_summary(&mut f, &end);
+        let has = !name.contains("no_summary");
+        assert_eq!(summary.is_some(), has, "{name}");
+        if let Some(s) = summary {
+            let total: u64 = s
+                .stats
+                .expect("statistics")
+                .channel_message_counts
+                .values()
+                .sum();
+            let want: u64 = e["topics"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|t| t["messages"].as_u64().unwrap())
+                .sum();
+            assert_eq!(total, want, "{name}");
+        }
+    }
+}

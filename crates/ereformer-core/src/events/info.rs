@@ -140,7 +140,7 @@ pub fn info_from_seekable<R: Read + Seek>(
         }
     };
     let summary = if error.is_none() && end.ends_with_magic && end.summary_start > 0 {
-        read_summary(&mut src)
+        read_summary(&mut src, &end)
     } else {
         None
     };

@@ -585,59 +585,88 @@ fn parse_data_record(opcode: u8, body: &[u8], offset: u64) -> Result<Option<Mcap
     }
 }
 
-/// Walks the records of a verified, decompressed chunk with the crate's `ChunkReader` and queues
-/// its Schema, Channel and Message records.
+/// Walks the records of a verified, decompressed chunk and queues its Schema, Channel and
+/// Message records. The framing is walked here rather than with the crate's `ChunkReader`,
+/// which parses every opcode it meets: its Attachment parser panics on a crafted body (see the
+/// test below), and a chunk may only hold Schema, Channel and Message records (spec §1.2), so
+/// only those reach `mcap::parse_record`.
 fn queue_chunk_records(
     records: &[u8],
     offset: u64,
     out: &mut VecDeque<McapItem>,
     out_bytes: &mut usize,
 ) -> Result<(), String> {
-    // Already decompressed and CRC-checked: hand the crate a plain chunk without a CRC.
-    let header = ChunkHeader {
-        message_start_time: 0,
-        message_end_time: 0,
-        uncompressed_size: records.len() as u64,
-        uncompressed_crc: 0,
-        compression: String::new(),
-        compressed_size: records.len() as u64,
-    };
-    let reader = mcap::read::ChunkReader::new(header, records).map_err(|e| e.to_string())?;
-    for record in reader {
-        let item = match record.map_err(|e| e.to_string())? {
-            Record::Schema { header, .. } => McapItem::Schema(SchemaRecord {
-                id: header.id,
-                name: header.name,
-                encoding: header.encoding,
-            }),
-            Record::Channel(c) => McapItem::Channel(ChannelRecord {
-                id: c.id,
-                schema_id: c.schema_id,
-                topic: c.topic,
-                message_encoding: c.message_encoding,
-            }),
-            Record::Message { header, data } => {
-                *out_bytes += data.len();
-                McapItem::Message(MessageRecord {
-                    channel_id: header.channel_id,
-                    sequence: header.sequence,
-                    log_time: header.log_time,
-                    publish_time: header.publish_time,
-                    data: data.into_owned(),
-                    offset,
-                })
-            }
-            _ => continue,
+    let mut pos = 0usize;
+    while pos < records.len() {
+        let rest = &records[pos..];
+        let Some((prefix, after)) = rest.split_first_chunk::<9>() else {
+            return Err(format!(
+                "{} trailing bytes at chunk byte {pos}, fewer than a record prefix",
+                rest.len()
+            ));
         };
-        out.push_back(item);
+        let opcode = prefix[0];
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&prefix[1..]);
+        let len = u64::from_le_bytes(len_bytes);
+        if len > after.len() as u64 {
+            return Err(format!(
+                "record (opcode {opcode:#04x}) at chunk byte {pos} declares length {len}, but \
+                 only {} bytes remain",
+                after.len()
+            ));
+        }
+        let body = &after[..len as usize];
+        if matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+            let item = parse_data_record(opcode, body, offset)
+                .map_err(|e| format!("record (opcode {opcode:#04x}) at chunk byte {pos}: {e}"))?;
+            if let Some(item) = item {
+                if let McapItem::Message(m) = &item {
+                    *out_bytes += m.data.len();
+                }
+                out.push_back(item);
+            }
+        }
+        pos += 9 + len as usize;
     }
     Ok(())
 }
 
+/// Whether the summary section (from `summary_start` to the Footer) is well framed and holds no
+/// record the crate's `SummaryReader` could choke on: it parses every record it meets, and its
+/// Attachment parser panics on a crafted body. Attachments never belong in a summary.
+fn summary_is_safe<R: Read + Seek>(src: &mut R, end: &FileEnd) -> Option<bool> {
+    let file_len = end.file_len?;
+    let footer_at = file_len.checked_sub(8 + FOOTER_RECORD_LEN)?;
+    let mut pos = end.summary_start;
+    src.seek(SeekFrom::Start(pos)).ok()?;
+    while pos < footer_at {
+        let mut prefix = [0u8; 9];
+        src.read_exact(&mut prefix).ok()?;
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&prefix[1..]);
+        let len = u64::from_le_bytes(len_bytes);
+        if prefix[0] == op::ATTACHMENT || len > footer_at.saturating_sub(pos + 9) {
+            return Some(false);
+        }
+        pos += 9 + len;
+        src.seek(SeekFrom::Start(pos)).ok()?;
+    }
+    Some(pos == footer_at)
+}
+
 /// Schemas, channels and per-channel message counts from the summary section, read with the
 /// crate's sans-io `SummaryReader`. `None` when the file has no (readable) summary.
-pub fn read_summary<R: Read + Seek>(src: &mut R) -> Option<mcap::Summary> {
+pub fn read_summary<R: Read + Seek>(src: &mut R, end: &FileEnd) -> Option<mcap::Summary> {
     use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    if !end.ends_with_magic || end.summary_start == 0 {
+        return None;
+    }
+    let safe = summary_is_safe(src, end);
+    src.seek(SeekFrom::Start(0)).ok()?;
+    if safe != Some(true) {
+        return None;
+    }
     let file_len = src.seek(SeekFrom::End(0)).ok()?;
     let mut reader = SummaryReader::new_with_options(
         SummaryReaderOptions::default()
@@ -744,5 +773,25 @@ mod tests {
             res.unwrap_err().kind(),
             "chunk_uncompressed_size_out_of_bounds"
         );
+    }
+
+    #[test]
+    fn records_other_than_schema_channel_message_inside_a_chunk_are_not_parsed() {
+        // A 32-byte Attachment body whose header fills it: the crate's attachment parser would
+        // slice past its CRC field. Chunks hold only Schema/Channel/Message (spec §1.2).
+        let mut att = Vec::new();
+        att.extend(0u64.to_le_bytes());
+        att.extend(0u64.to_le_bytes());
+        att.extend(0u32.to_le_bytes());
+        att.extend(0u32.to_le_bytes());
+        att.extend(0u64.to_le_bytes());
+        let mut records = vec![op::ATTACHMENT];
+        records.extend((att.len() as u64).to_le_bytes());
+        records.extend(att);
+        let mut q = VecDeque::new();
+        let mut n = 0;
+        let res =
+            std::panic::catch_unwind(move || queue_chunk_records(&records, 0, &mut q, &mut n));
+        assert!(res.is_ok(), "panicked");
     }
 }

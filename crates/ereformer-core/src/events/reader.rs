@@ -190,7 +190,7 @@ impl<R: Read + Seek> EventReader<R> {
         };
         let end = FileEnd::probe(&mut src).map_err(io)?;
         let summary = if end.ends_with_magic && end.summary_start > 0 {
-            read_summary(&mut src)
+            read_summary(&mut src, &end)
         } else {
             None
         };
