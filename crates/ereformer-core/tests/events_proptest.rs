@@ -189,3 +189,21 @@ fn hostile_lengths_in_every_record_are_errors_not_allocations() {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    /// Mutations in the summary section and footer (read by the crate's SummaryReader).
+    #[test]
+    fn mutated_summaries_never_panic(which in 0usize..3,
+                                     edits in proptest::collection::vec((0usize..4096, any::<u8>()), 1..6)) {
+        let names = ["variant_chunked_zstd.mcap", "variant_unchunked.mcap", "davis346_libcaer_cmp_ros2bag.mcap"];
+        let mut bytes = fixture_bytes(names[which]);
+        let n = bytes.len();
+        for (i, v) in &edits {
+            bytes[n - 1 - (i % n.min(4096))] = *v;
+        }
+        drain(EventReader::from_seekable(Cursor::new(&bytes), Path::new("mutated.mcap"), ReaderOptions::default()));
+        let _ = ereformer_core::events::info::info_from_seekable(Cursor::new(&bytes), Path::new("m.mcap"), &Default::default());
+    }
+}

@@ -1,15 +1,16 @@
 //! Streaming MCAP container reader (spec `event-formats.md` §1).
 //!
-//! Records are parsed by the `mcap` crate (`mcap::parse_record`, `mcap::read::ChunkReader`,
-//! the sans-io `SummaryReader`); only the 9-byte record framing of the top level is walked here,
-//! because the crate's linear readers cannot do three things the spec needs (§1.4): report the
+//! Records are parsed by the `mcap` crate (`mcap::parse_record`, the sans-io `SummaryReader`);
+//! only the 9-byte record framing is walked here (top level and inside chunks), because the
+//! crate's linear readers cannot do three things the spec needs (§1.4): report the
 //! file offset of the record that failed, tell a cut-off file (warning, keep what was read) from
 //! a corrupt record length in a complete file (error), and check a hostile length against the
 //! bytes actually left before reading. Chunks are decompressed here with the same `zstd`/`lz4`
 //! crates the `mcap` crate uses, into a buffer that grows with the data actually produced and
 //! never past the declared (and capped) `uncompressed_size`: the crate's chunk reader would
-//! reserve whatever an inner record length claims, which a hostile file controls. The CRC is
-//! checked before any record of the chunk is yielded (a stored CRC of 0 means none).
+//! reserve whatever an inner record length claims, which a hostile file controls, and it parses
+//! every opcode (its Attachment parser panics on a crafted body). The CRC is checked before any
+//! record of the chunk is yielded (a stored CRC of 0 means none).
 //!
 //! Memory: one record body (the largest record read so far) plus one decompressed chunk and its
 //! records, whatever the file length. [`McapReader::buffered_bytes`] reports it.
