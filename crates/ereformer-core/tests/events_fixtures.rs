@@ -386,3 +386,44 @@ fn summaries_are_read_where_files_have_them() {
         }
     }
 }
+
+/// The sans-io container decoder fed in odd-sized slices gives the same records and warnings
+/// as the pull reader (here on a chunked, an unchunked and a truncated file).
+#[test]
+fn fed_decoder_matches_the_pull_reader() {
+    use ereformer_core::events::mcap_reader::{FileEnd, McapItem};
+    use ereformer_core::events::{McapDecoder, McapEvent, McapReader};
+    for name in [
+        "variant_chunked_lz4.mcap",
+        "variant_unchunked.mcap",
+        "damaged_truncated_chunked.mcap",
+    ] {
+        let bytes = std::fs::read(common::fixture(name)).unwrap();
+        let mut pull = McapReader::with_end(
+            &bytes[..],
+            Path::new(name),
+            FileEnd::default(),
+            Default::default(),
+        );
+        let mut want: Vec<McapItem> = Vec::new();
+        while let Some(i) = pull.next_item().unwrap() {
+            want.push(i);
+        }
+        let mut dec = McapDecoder::new(Path::new(name), FileEnd::default(), Default::default());
+        let mut got = Vec::new();
+        let mut pieces = bytes.chunks(777);
+        loop {
+            match dec.next_event().unwrap() {
+                McapEvent::Item(i) => got.push(i),
+                McapEvent::End => break,
+                McapEvent::NeedData(_) => match pieces.next() {
+                    Some(p) => dec.feed(p),
+                    None => dec.finish_input(),
+                },
+            }
+        }
+        assert_eq!(got.len(), want.len(), "{name}");
+        assert!(got == want, "{name}: records differ");
+        assert_eq!(dec.warnings(), pull.warnings(), "{name}");
+    }
+}

@@ -19,7 +19,7 @@ use std::collections::VecDeque;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use mcap::records::{op, ChunkHeader, Record};
+use mcap::records::{op, Record};
 
 use super::error::EventsError;
 
@@ -162,16 +162,33 @@ enum State {
     Done,
 }
 
-/// Streams the Schema, Channel and Message records of an MCAP file front to back, through
-/// chunks, using only the data section (the summary is an optimisation, spec §1.3).
-pub struct McapReader<R> {
-    src: R,
+/// What [`McapDecoder::next_event`] asks for or gives.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum McapEvent {
+    /// The next Schema, Channel or Message record.
+    Item(McapItem),
+    /// Feed at least this many more bytes (or call [`McapDecoder::finish_input`]).
+    NeedData(usize),
+    /// The end of the data section, or a truncation point (with a [`Warning::Truncated`]).
+    End,
+}
+
+/// The sans-io core of the container reader: fed byte slices in file order, it yields the
+/// Schema, Channel and Message records of the data section, through chunks. Files, streams and
+/// bindings share it; [`McapReader`] drives it from any `Read`.
+///
+/// It holds at most one top-level record (plus what was fed past it) and one decompressed
+/// chunk with its records.
+pub struct McapDecoder {
     file: PathBuf,
     opts: McapOptions,
     end: FileEnd,
-    pos: u64,
     state: State,
-    body: Vec<u8>,
+    /// File offset of `buf[start]`.
+    pos: u64,
+    buf: Vec<u8>,
+    start: usize,
+    input_done: bool,
     chunk_buf: Vec<u8>,
     pending: VecDeque<McapItem>,
     pending_bytes: usize,
@@ -180,33 +197,21 @@ pub struct McapReader<R> {
     peak_buffered: usize,
 }
 
-impl McapReader<std::io::BufReader<std::fs::File>> {
-    /// Opens a file on disk.
-    pub fn open(path: &Path, opts: McapOptions) -> Result<Self, EventsError> {
-        let io = |source| EventsError::Io {
-            file: path.to_path_buf(),
-            source,
-        };
-        let mut f =
-            std::io::BufReader::with_capacity(1 << 16, std::fs::File::open(path).map_err(io)?);
-        let end = FileEnd::probe(&mut f).map_err(io)?;
-        Ok(Self::with_end(f, path, end, opts))
-    }
-}
-
-impl<R: Read> McapReader<R> {
-    /// A reader over any byte source positioned at the file's start. `end` tells what is known
-    /// about the end of the file; for a pure stream pass `FileEnd::default()`, and a record
-    /// that runs past the end of the stream is then taken as the truncation point.
-    pub fn with_end(src: R, name: &Path, end: FileEnd, opts: McapOptions) -> Self {
+impl McapDecoder {
+    /// A decoder for the file called `name` (used in messages). `end` tells what is known about
+    /// the end of the file; for a pure stream pass `FileEnd::default()`, and a record that runs
+    /// past the end of the input is then the truncation point unless the input ends with the
+    /// magic.
+    pub fn new(name: &Path, end: FileEnd, opts: McapOptions) -> Self {
         Self {
-            src,
             file: name.to_path_buf(),
             opts,
             end,
-            pos: 0,
             state: State::Magic,
-            body: Vec::new(),
+            pos: 0,
+            buf: Vec::new(),
+            start: 0,
+            input_done: false,
             chunk_buf: Vec::new(),
             pending: VecDeque::new(),
             pending_bytes: 0,
@@ -214,6 +219,20 @@ impl<R: Read> McapReader<R> {
             skipped_chunks: 0,
             peak_buffered: 0,
         }
+    }
+
+    /// Appends the next bytes of the file.
+    pub fn feed(&mut self, bytes: &[u8]) {
+        if self.start > 0 && self.start >= self.buf.len() / 2 {
+            self.buf.drain(..self.start);
+            self.start = 0;
+        }
+        self.buf.extend_from_slice(bytes);
+    }
+
+    /// No more bytes will come: an incomplete record is then a truncation point.
+    pub fn finish_input(&mut self) {
+        self.input_done = true;
     }
 
     pub fn file(&self) -> &Path {
@@ -236,10 +255,9 @@ impl<R: Read> McapReader<R> {
         self.skipped_chunks
     }
 
-    /// Bytes the reader holds now: record and chunk buffers and the queued records of the
-    /// current chunk.
+    /// Bytes held now: input buffer, decompressed chunk and the queued records of that chunk.
     pub fn buffered_bytes(&self) -> usize {
-        self.body.capacity() + self.chunk_buf.capacity() + self.pending_bytes
+        self.buf.capacity() + self.chunk_buf.capacity() + self.pending_bytes
     }
 
     /// The largest [`Self::buffered_bytes`] seen so far.
@@ -252,29 +270,20 @@ impl<R: Read> McapReader<R> {
         self.pos
     }
 
-    fn io_err(&self, source: std::io::Error) -> EventsError {
-        EventsError::Io {
-            file: self.file.clone(),
-            source,
-        }
+    fn available(&self) -> &[u8] {
+        &self.buf[self.start..]
     }
 
-    /// Reads up to `buf.len()` bytes, fewer only at end of input.
-    fn read_full(&mut self, buf: &mut [u8]) -> Result<usize, EventsError> {
-        let mut n = 0;
-        while n < buf.len() {
-            match self.src.read(&mut buf[n..]) {
-                Ok(0) => break,
-                Ok(k) => n += k,
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) => return Err(self.io_err(e)),
-            }
-        }
-        Ok(n)
+    fn consume(&mut self, n: usize) {
+        self.start += n;
+        self.pos += n as u64;
     }
 
     fn truncated(&mut self, offset: u64) {
-        let file_len = self.end.file_len.unwrap_or(self.pos);
+        let file_len = self
+            .end
+            .file_len
+            .unwrap_or(self.pos + self.available().len() as u64);
         log::warn!(
             "{}: truncated at record offset {offset} ({file_len} bytes)",
             self.file.display()
@@ -292,10 +301,10 @@ impl<R: Read> McapReader<R> {
         }
     }
 
-    /// The next Schema, Channel or Message record in file order; `None` at the end of the data
-    /// section (or at a truncation point, with a [`Warning::Truncated`]).
-    pub fn next_item(&mut self) -> Result<Option<McapItem>, EventsError> {
-        let result = self.next_item_inner();
+    /// The next step. After an error the decoder is done.
+    pub fn next_event(&mut self) -> Result<McapEvent, EventsError> {
+        let result = self.next_event_inner();
+        self.peak_buffered = self.peak_buffered.max(self.buffered_bytes());
         if result.is_err() {
             self.state = State::Done;
             self.pending.clear();
@@ -304,55 +313,59 @@ impl<R: Read> McapReader<R> {
         result
     }
 
-    fn next_item_inner(&mut self) -> Result<Option<McapItem>, EventsError> {
+    fn next_event_inner(&mut self) -> Result<McapEvent, EventsError> {
         loop {
             if let Some(item) = self.pending.pop_front() {
                 if let McapItem::Message(m) = &item {
                     self.pending_bytes = self.pending_bytes.saturating_sub(m.data.len());
                 }
-                return Ok(Some(item));
+                return Ok(McapEvent::Item(item));
             }
             match self.state {
-                State::Done => return Ok(None),
+                State::Done => return Ok(McapEvent::End),
                 State::Magic => {
-                    let mut magic = [0u8; 8];
-                    let n = self.read_full(&mut magic)?;
-                    if n < 8 || &magic != MAGIC {
+                    let have = self.available().len();
+                    if have < MAGIC.len() && !self.input_done {
+                        return Ok(McapEvent::NeedData(MAGIC.len() - have));
+                    }
+                    if have < MAGIC.len() || &self.available()[..MAGIC.len()] != MAGIC {
                         return Err(EventsError::BadMagic {
                             file: self.file.clone(),
                             offset: 0,
                         });
                     }
-                    self.pos = 8;
+                    self.consume(MAGIC.len());
                     self.state = State::Records;
                 }
-                State::Records => {
-                    if let Some(item) = self.next_record()? {
-                        return Ok(Some(item));
-                    }
-                }
+                State::Records => match self.next_record()? {
+                    Step::Item(item) => return Ok(McapEvent::Item(item)),
+                    Step::Need(n) => return Ok(McapEvent::NeedData(n)),
+                    Step::Continue => {}
+                },
             }
         }
     }
 
-    /// Reads one top-level record; returns an item for Schema/Channel/Message, queues chunk
-    /// contents, or returns `None` after handling anything else.
-    fn next_record(&mut self) -> Result<Option<McapItem>, EventsError> {
+    /// Handles one top-level record if it is all there.
+    fn next_record(&mut self) -> Result<Step, EventsError> {
         let offset = self.pos;
-        let mut prefix = [0u8; PREFIX_LEN as usize];
-        let n = self.read_full(&mut prefix)?;
-        if n < prefix.len() {
+        let have = self.available().len();
+        if have < PREFIX_LEN as usize {
+            if !self.input_done {
+                return Ok(Step::Need(PREFIX_LEN as usize - have));
+            }
             // No Footer and no end magic were reached: the recording was cut off here.
             self.truncated(offset);
-            return Ok(None);
+            return Ok(Step::Continue);
         }
+        let prefix = &self.available()[..PREFIX_LEN as usize];
         let opcode = prefix[0];
         let mut len_bytes = [0u8; 8];
         len_bytes.copy_from_slice(&prefix[1..9]);
         let length = u64::from_le_bytes(len_bytes);
         let body_start = offset + PREFIX_LEN;
 
-        // Spec §1.4: check the length against what is left before reading or allocating.
+        // Spec §1.4: check the length against what is left before buffering or allocating.
         if let Some(file_len) = self.end.file_len {
             let left_in_file = file_len.saturating_sub(body_start);
             if self.end.ends_with_magic {
@@ -377,7 +390,7 @@ impl<R: Read> McapReader<R> {
                 }
             } else if length > left_in_file {
                 self.truncated(offset);
-                return Ok(None);
+                return Ok(Step::Continue);
             }
         } else if length > self.opts.max_record_bytes {
             return Err(EventsError::RecordLengthOutOfBounds {
@@ -390,41 +403,47 @@ impl<R: Read> McapReader<R> {
             });
         }
 
-        self.body.clear();
-        let got = (&mut self.src)
-            .take(length)
-            .read_to_end(&mut self.body)
-            .map_err(|e| EventsError::Io {
-                file: self.file.clone(),
-                source: e,
-            })?;
-        if (got as u64) < length {
-            // A stream whose last bytes are the magic was complete: the length is corrupt.
-            if self.end.file_len.is_none() && self.body.ends_with(MAGIC) {
+        // Fits in usize: bounded by the file length or by max_record_bytes above.
+        let need = PREFIX_LEN as usize + length as usize;
+        if have < need {
+            if !self.input_done {
+                return Ok(Step::Need(need - have));
+            }
+            // An input whose last bytes are the magic was complete: the length is corrupt.
+            if self.end.file_len.is_none() && self.available().ends_with(MAGIC) {
                 return Err(EventsError::RecordLengthOutOfBounds {
                     file: self.file.clone(),
                     offset,
                     opcode,
                     length,
-                    available: got as u64,
+                    available: (have - PREFIX_LEN as usize) as u64,
                     limit: "the end of the stream",
                 });
             }
             self.truncated(offset);
-            return Ok(None);
+            return Ok(Step::Continue);
         }
-        self.pos = body_start + length;
 
+        let buf = std::mem::take(&mut self.buf);
+        let body = &buf[self.start + PREFIX_LEN as usize..self.start + need];
+        let result = self.handle_record(opcode, offset, body);
+        self.buf = buf;
+        self.consume(need);
+        result
+    }
+
+    fn handle_record(&mut self, opcode: u8, offset: u64, body: &[u8]) -> Result<Step, EventsError> {
         match opcode {
             op::SCHEMA | op::CHANNEL | op::MESSAGE => {
-                let body = std::mem::take(&mut self.body);
-                let item = parse_data_record(opcode, &body, offset)
-                    .map_err(|e| self.bad_record(offset, opcode, e));
-                self.body = body;
-                item
+                match parse_data_record(opcode, body, offset)
+                    .map_err(|e| self.bad_record(offset, opcode, e))?
+                {
+                    Some(item) => Ok(Step::Item(item)),
+                    None => Ok(Step::Continue),
+                }
             }
             op::CHUNK => {
-                match self.read_chunk(offset) {
+                match self.read_chunk_body(offset, body) {
                     Ok(()) => {}
                     Err(e) if self.opts.lenient && e.is_skippable_chunk_error() => {
                         log::warn!("{e}");
@@ -438,24 +457,16 @@ impl<R: Read> McapReader<R> {
                     }
                     Err(e) => return Err(e),
                 }
-                self.peak_buffered = self.peak_buffered.max(self.buffered_bytes());
-                Ok(None)
+                Ok(Step::Continue)
             }
             // The data section ends here; the summary repeats what was streamed.
             op::DATA_END | op::FOOTER => {
                 self.state = State::Done;
-                Ok(None)
+                Ok(Step::Continue)
             }
             // Header, MessageIndex, Attachment, Metadata, indexes, unknown opcodes: skipped.
-            _ => Ok(None),
+            _ => Ok(Step::Continue),
         }
-    }
-
-    fn read_chunk(&mut self, offset: u64) -> Result<(), EventsError> {
-        let body = std::mem::take(&mut self.body);
-        let result = self.read_chunk_body(offset, &body);
-        self.body = body;
-        result
     }
 
     fn read_chunk_body(&mut self, offset: u64, body: &[u8]) -> Result<(), EventsError> {
@@ -541,6 +552,118 @@ impl<R: Read> McapReader<R> {
             offset,
             reason,
         })
+    }
+}
+
+enum Step {
+    Item(McapItem),
+    Need(usize),
+    Continue,
+}
+
+/// Streams the Schema, Channel and Message records of an MCAP file front to back, through
+/// chunks, using only the data section (the summary is an optimisation, spec §1.3): a
+/// [`McapDecoder`] fed from any `Read`.
+pub struct McapReader<R> {
+    src: R,
+    dec: McapDecoder,
+    scratch: Vec<u8>,
+}
+
+/// Bytes read from the source at a time.
+const READ_SIZE: usize = 64 * 1024;
+
+impl McapReader<std::io::BufReader<std::fs::File>> {
+    /// Opens a file on disk.
+    pub fn open(path: &Path, opts: McapOptions) -> Result<Self, EventsError> {
+        let io = |source| EventsError::Io {
+            file: path.to_path_buf(),
+            source,
+        };
+        let mut f =
+            std::io::BufReader::with_capacity(READ_SIZE, std::fs::File::open(path).map_err(io)?);
+        let end = FileEnd::probe(&mut f).map_err(io)?;
+        Ok(Self::with_end(f, path, end, opts))
+    }
+}
+
+impl<R: Read> McapReader<R> {
+    /// A reader over any byte source positioned at the file's start (see [`McapDecoder::new`]
+    /// for `end`).
+    pub fn with_end(src: R, name: &Path, end: FileEnd, opts: McapOptions) -> Self {
+        Self {
+            src,
+            dec: McapDecoder::new(name, end, opts),
+            scratch: Vec::new(),
+        }
+    }
+
+    pub fn file(&self) -> &Path {
+        self.dec.file()
+    }
+
+    pub fn file_end(&self) -> FileEnd {
+        self.dec.file_end()
+    }
+
+    pub fn warnings(&self) -> &[Warning] {
+        self.dec.warnings()
+    }
+
+    pub fn take_warnings(&mut self) -> Vec<Warning> {
+        self.dec.take_warnings()
+    }
+
+    pub fn skipped_chunks(&self) -> u64 {
+        self.dec.skipped_chunks()
+    }
+
+    /// Bytes the reader holds now (decoder buffers and the read buffer).
+    pub fn buffered_bytes(&self) -> usize {
+        self.dec.buffered_bytes() + self.scratch.capacity()
+    }
+
+    /// The largest [`Self::buffered_bytes`] seen so far.
+    pub fn peak_buffered_bytes(&self) -> usize {
+        self.dec.peak_buffered_bytes() + self.scratch.capacity()
+    }
+
+    /// File offset of the next record.
+    pub fn position(&self) -> u64 {
+        self.dec.position()
+    }
+
+    /// The next Schema, Channel or Message record in file order; `None` at the end of the data
+    /// section (or at a truncation point, with a [`Warning::Truncated`]).
+    pub fn next_item(&mut self) -> Result<Option<McapItem>, EventsError> {
+        loop {
+            match self.dec.next_event()? {
+                McapEvent::Item(item) => return Ok(Some(item)),
+                McapEvent::End => return Ok(None),
+                McapEvent::NeedData(_) => {
+                    if self.scratch.is_empty() {
+                        self.scratch = vec![0; READ_SIZE];
+                    }
+                    let n = loop {
+                        match self.src.read(&mut self.scratch) {
+                            Ok(n) => break n,
+                            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                            Err(source) => {
+                                return Err(EventsError::Io {
+                                    file: self.dec.file().to_path_buf(),
+                                    source,
+                                })
+                            }
+                        }
+                    };
+                    if n == 0 {
+                        self.dec.finish_input();
+                    } else {
+                        self.dec.feed(&self.scratch[..n]);
+                    }
+                }
+            }
+        }
     }
 }
 

@@ -22,6 +22,6 @@ pub use error::{
 };
 pub use event::{Event, EventBatch, EventSink, Trigger};
 pub use info::{file_info, FileInfo, InfoOptions, InfoOutcome, TopicInfo};
-pub use mcap_reader::{McapOptions, McapReader, Warning};
+pub use mcap_reader::{McapDecoder, McapEvent, McapOptions, McapReader, Warning};
 pub use reader::{EventReader, ReaderOptions, ReaderStats};
 pub use topic::{TopicDecoder, TopicMeta};
