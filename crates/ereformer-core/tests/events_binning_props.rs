@@ -52,13 +52,12 @@ proptest! {
         let mut cfg = BinningConfig::new(mode.clone(), (10, 8));
         cfg.start_us = start;
         let mut binner = Binner::from_events(events, cfg).unwrap();
+
         let mut binned = 0u64;
-        let mut index = 0u64;
         let mut first = true;
-        while let Some(bin) = binner.next() {
+        for (index, bin) in binner.by_ref().enumerate() {
             let bin = bin.unwrap();
-            prop_assert_eq!(bin.index, index);
-            index += 1;
+            prop_assert_eq!(bin.index, index as u64);
             if first {
                 prop_assert!(bin.reset, "a reset comes before the first bin");
                 first = false;
