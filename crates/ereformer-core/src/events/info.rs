@@ -10,7 +10,7 @@ use std::path::Path;
 use super::error::EventsError;
 use super::mcap_reader::{read_summary, FileEnd, McapOptions, McapReader};
 use super::message::MessageKind;
-use super::reader::Registry;
+use super::reader::{summary_counts, Registry};
 use super::topic::TopicDecoder;
 
 /// Options of [`file_info`].
@@ -144,14 +144,10 @@ pub fn info_from_seekable<R: Read + Seek>(
     } else {
         None
     };
-    let summary_counts: Option<HashMap<u16, u64>> = summary.as_ref().and_then(|s| {
-        s.stats.as_ref().map(|st| {
-            st.channel_message_counts
-                .iter()
-                .map(|(k, v)| (*k, *v))
-                .collect()
-        })
-    });
+    let from_summary: Option<HashMap<u16, u64>> = summary
+        .as_ref()
+        .filter(|s| s.stats.is_some())
+        .map(summary_counts);
     let mut registry = summary
         .as_ref()
         .map(Registry::from_summary)
@@ -231,7 +227,7 @@ pub fn info_from_seekable<R: Read + Seek>(
     let warnings: Vec<String> = mcap.warnings().iter().map(|w| w.to_string()).collect();
 
     // Message counts: the summary's when present, else those counted while streaming.
-    let counts = match (&summary_counts, &error) {
+    let counts = match (&from_summary, &error) {
         (Some(s), None) => s.clone(),
         _ => counted,
     };

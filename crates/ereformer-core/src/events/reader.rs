@@ -114,18 +114,38 @@ impl Registry {
     }
 }
 
-/// Scans a whole file for its channels and message counts (no payload decoding).
+/// Per-channel message counts from the summary's Statistics record.
+pub(crate) fn summary_counts(summary: &mcap::Summary) -> HashMap<u16, u64> {
+    summary
+        .stats
+        .as_ref()
+        .map(|st| {
+            st.channel_message_counts
+                .iter()
+                .map(|(k, v)| (*k, *v))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Scans a file for its channels and message counts (no payload decoding). On damage it keeps
+/// what was read before it, and returns the error beside it.
 fn scan_topics<R: Read>(
     mut mcap: McapReader<R>,
-) -> Result<(Registry, HashMap<u16, u64>), EventsError> {
+) -> (Registry, HashMap<u16, u64>, Option<EventsError>) {
     let mut reg = Registry::default();
     let mut counts: HashMap<u16, u64> = HashMap::new();
-    while let Some(item) = mcap.next_item()? {
-        if let Some(m) = reg.note(item) {
-            *counts.entry(m.channel_id).or_default() += 1;
+    loop {
+        match mcap.next_item() {
+            Ok(Some(item)) => {
+                if let Some(m) = reg.note(item) {
+                    *counts.entry(m.channel_id).or_default() += 1;
+                }
+            }
+            Ok(None) => return (reg, counts, None),
+            Err(e) => return (reg, counts, Some(e)),
         }
     }
-    Ok((reg, counts))
 }
 
 /// The decoded events of one topic, one [`EventBatch`] per message, in stream order.
@@ -194,35 +214,17 @@ impl<R: Read + Seek> EventReader<R> {
         } else {
             None
         };
-        let ((registry, counts), scan_err) = match &summary {
+        let (registry, counts, scan_err) = match &summary {
             Some(s) if !s.channels.is_empty() => {
-                let counts = s
-                    .stats
-                    .as_ref()
-                    .map(|st| {
-                        st.channel_message_counts
-                            .iter()
-                            .map(|(k, v)| (*k, *v))
-                            .collect()
-                    })
-                    .unwrap_or_default();
-                ((Registry::from_summary(s), counts), None)
+                (Registry::from_summary(s), summary_counts(s), None)
             }
             _ => {
-                let scan = McapReader::with_end(&mut src, name, end, mcap_opts.clone());
-                let res = scan_topics(scan);
+                // A damaged file: choose from what could be read; streaming then reports the
+                // damage where it is.
+                let scan =
+                    scan_topics(McapReader::with_end(&mut src, name, end, mcap_opts.clone()));
                 src.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
-                match res {
-                    Ok(r) => (r, None),
-                    // A damaged file: choose from what could be read; streaming then reports
-                    // the damage where it is.
-                    Err(e) => {
-                        let partial = McapReader::with_end(&mut src, name, end, mcap_opts.clone());
-                        let r = scan_until_error(partial);
-                        src.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
-                        (r, Some(e))
-                    }
-                }
+                scan
             }
         };
         let candidates = registry.candidates(&counts);
@@ -239,17 +241,6 @@ impl<R: Read + Seek> EventReader<R> {
         let mcap = McapReader::with_end(src, name, end, mcap_opts);
         Ok(Self::with_parts(mcap, registry, decoder, Some(meta.topic)))
     }
-}
-
-fn scan_until_error<R: Read>(mut mcap: McapReader<R>) -> (Registry, HashMap<u16, u64>) {
-    let mut reg = Registry::default();
-    let mut counts: HashMap<u16, u64> = HashMap::new();
-    while let Ok(Some(item)) = mcap.next_item() {
-        if let Some(m) = reg.note(item) {
-            *counts.entry(m.channel_id).or_default() += 1;
-        }
-    }
-    (reg, counts)
 }
 
 impl<R: Read> EventReader<R> {
