@@ -177,6 +177,7 @@ pub struct EventReader<R> {
     stats: ReaderStats,
     warnings: Vec<Warning>,
     first_stamp_minus_first_t: Option<i64>,
+    channel_is_chosen: HashMap<u16, bool>,
     done: bool,
 }
 
@@ -302,6 +303,7 @@ impl<R: Read> EventReader<R> {
             stats: ReaderStats::default(),
             warnings: Vec::new(),
             first_stamp_minus_first_t: None,
+            channel_is_chosen: HashMap::new(),
             done: false,
         }
     }
@@ -387,6 +389,33 @@ impl<R: Read> EventReader<R> {
         }
     }
 
+    /// Whether a channel carries the chosen topic (cached per channel id); notes other event
+    /// topics as a warning once.
+    fn is_chosen(&mut self, channel_id: u16) -> bool {
+        if let Some(&chosen) = self.channel_is_chosen.get(&channel_id) {
+            return chosen;
+        }
+        let Some(meta) = self.registry.meta(channel_id) else {
+            return false;
+        };
+        let chosen = Some(&meta.topic) == self.chosen.as_ref();
+        if !chosen && MessageKind::from_schema_name(&meta.schema).is_some() {
+            let w = format!(
+                "another event topic {} ({}) is not read",
+                meta.topic, meta.schema
+            );
+            if !self
+                .warnings
+                .iter()
+                .any(|x| matches!(x, Warning::Other(s) if *s == w))
+            {
+                self.warnings.push(Warning::Other(w));
+            }
+        }
+        self.channel_is_chosen.insert(channel_id, chosen);
+        chosen
+    }
+
     fn next_batch(&mut self) -> Option<Result<EventBatch, EventsError>> {
         if let Some(b) = self.peeked.take() {
             return Some(Ok(b));
@@ -407,23 +436,11 @@ impl<R: Read> EventReader<R> {
                 }
             };
             let Some(msg) = self.registry.note(item) else {
+                // A new schema or channel may change what a channel id means.
+                self.channel_is_chosen.clear();
                 continue;
             };
-            let Some(meta) = self.registry.meta(msg.channel_id) else {
-                continue;
-            };
-            if Some(&meta.topic) != self.chosen.as_ref() {
-                if MessageKind::from_schema_name(&meta.schema).is_some()
-                    && !self
-                        .warnings
-                        .iter()
-                        .any(|w| matches!(w, Warning::Other(s) if s.contains(&meta.topic)))
-                {
-                    self.warnings.push(Warning::Other(format!(
-                        "another event topic {} ({}) is not read",
-                        meta.topic, meta.schema
-                    )));
-                }
+            if !self.is_chosen(msg.channel_id) {
                 continue;
             }
             match self.decoder.decode(&msg) {

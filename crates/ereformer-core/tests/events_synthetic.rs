@@ -1,5 +1,7 @@
-//! Memory stays bounded by the largest chunk, whatever the file length (issue 3): a synthetic
-//! recording of many zstd chunks is streamed while the reader's held bytes are tracked.
+//! Synthetic recordings written with the `mcap` crate's writer: memory stays bounded by the
+//! largest chunk whatever the file length (a file of many zstd chunks is streamed while the
+//! reader's held bytes are tracked), seekable and stream reading agree, and topic selection
+//! with several event topics.
 
 use std::collections::BTreeMap;
 use std::io::Cursor;
@@ -118,4 +120,109 @@ fn seekable_and_stream_agree_on_a_synthetic_file() {
     let b: Vec<_> = r.map(|b| b.unwrap().events).collect();
     assert_eq!(a, b);
     assert_eq!(a.iter().map(Vec::len).sum::<usize>(), 30 * 500);
+}
+
+/// Two event topics and one other: selection needs a name (error lists both with their types
+/// and counts); by name, the other event topic is skipped with a warning; `info` reports all.
+#[test]
+fn two_event_topics_need_a_name() {
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .create(Cursor::new(Vec::new()))
+        .unwrap();
+    let schema = w
+        .add_schema("event_camera_msgs/msg/EventPacket", "ros2msg", b"")
+        .unwrap();
+    let other = w.add_schema("sensor_msgs/msg/Imu", "ros2msg", b"").unwrap();
+    let a = w
+        .add_channel(schema, "/left", "cdr", &BTreeMap::new())
+        .unwrap();
+    let b = w
+        .add_channel(schema, "/right", "cdr", &BTreeMap::new())
+        .unwrap();
+    let imu = w
+        .add_channel(other, "/imu", "cdr", &BTreeMap::new())
+        .unwrap();
+    let payload: Vec<u8> = [0x8000u16, 0x6001, 0x0002, 0x2803]
+        .iter()
+        .flat_map(|w| w.to_le_bytes())
+        .collect();
+    for (i, ch) in [a, b, imu, a].into_iter().enumerate() {
+        let h = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: i as u32,
+            log_time: i as u64,
+            publish_time: i as u64,
+        };
+        w.write_to_known_channel(&h, &packet(0, &payload)).unwrap();
+    }
+    w.finish().unwrap();
+    let bytes = w.into_inner().into_inner();
+
+    let e = EventReader::from_seekable(
+        Cursor::new(&bytes),
+        Path::new("two.mcap"),
+        ReaderOptions::default(),
+    )
+    .err()
+    .unwrap();
+    assert_eq!(e.kind(), "ambiguous_topic");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("/left (event_camera_msgs/msg/EventPacket, 2 messages)"),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("/right (event_camera_msgs/msg/EventPacket, 1 messages)"),
+        "{msg}"
+    );
+
+    let opts = ReaderOptions {
+        topic: Some("/left".into()),
+        ..Default::default()
+    };
+    let mut r =
+        EventReader::from_seekable(Cursor::new(&bytes), Path::new("two.mcap"), opts).unwrap();
+    let batches: Vec<_> = r.by_ref().map(|b| b.unwrap()).collect();
+    assert_eq!(batches.len(), 2);
+    assert_eq!(
+        batches[0].events[0],
+        ereformer_core::events::Event {
+            t: 1,
+            x: 3,
+            y: 2,
+            p: 1
+        }
+    );
+    assert!(r
+        .warnings()
+        .iter()
+        .any(|w| w.to_string().contains("/right")));
+
+    let info = ereformer_core::events::info::info_from_seekable(
+        Cursor::new(&bytes),
+        Path::new("two.mcap"),
+        &Default::default(),
+    );
+    assert!(info.error.is_none());
+    let topics: Vec<_> = info
+        .info
+        .topics
+        .iter()
+        .map(|t| {
+            (
+                t.topic.as_str(),
+                t.messages,
+                t.events.as_ref().map(|e| e.events),
+            )
+        })
+        .collect();
+    assert_eq!(
+        topics,
+        vec![
+            ("/left", 2, Some(2)),
+            ("/right", 1, Some(1)),
+            ("/imu", 1, None)
+        ]
+    );
 }
