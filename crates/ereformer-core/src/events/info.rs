@@ -246,7 +246,7 @@ pub fn info_from_seekable<R: Read + Seek>(
                 c.frame_id = d.frame_id().map(str::to_string);
             }
             if let (Some(a), Some(b)) = (c.first_t_us, c.last_t_us) {
-                let span = (b - a) as f64 / 1e6;
+                let span = b.saturating_sub(a) as f64 / 1e6;
                 c.duration_s = Some(span);
                 if span > 0.0 {
                     c.mean_rate_ev_per_s = Some(c.events as f64 / span);
