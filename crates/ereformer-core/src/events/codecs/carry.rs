@@ -1,9 +1,12 @@
-//! A partial word carried between two `feed` calls.
+//! Splitting a payload fed in arbitrary slices into fixed-size words, carrying a partial word
+//! from one `feed` call to the next (shared by every payload decoder).
 
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Carry<const N: usize> {
     buf: [u8; N],
     len: usize,
+    /// Bytes of the current message fed so far (for error positions).
+    fed: usize,
 }
 
 impl<const N: usize> Default for Carry<N> {
@@ -11,38 +14,51 @@ impl<const N: usize> Default for Carry<N> {
         Self {
             buf: [0; N],
             len: 0,
+            fed: 0,
         }
     }
 }
 
 impl<const N: usize> Carry<N> {
-    /// Completes a carried partial word with the head of `bytes`. Returns the word, if complete,
-    /// and the bytes not used.
-    #[inline]
-    pub fn complete<'a>(&mut self, bytes: &'a [u8]) -> (Option<[u8; N]>, &'a [u8]) {
-        if self.len == 0 {
-            return (None, bytes);
-        }
-        let need = (N - self.len).min(bytes.len());
-        self.buf[self.len..self.len + need].copy_from_slice(&bytes[..need]);
-        self.len += need;
-        if self.len == N {
+    /// Calls `f(word, byte_position_in_message)` for every complete word of `bytes`: first the
+    /// word carried from the previous call, if this completes it; the incomplete tail is kept
+    /// for the next call.
+    #[inline(always)]
+    pub fn words<E>(
+        &mut self,
+        bytes: &[u8],
+        mut f: impl FnMut([u8; N], usize) -> Result<(), E>,
+    ) -> Result<(), E> {
+        let before = self.fed;
+        self.fed += bytes.len();
+        let mut rest = bytes;
+        if self.len > 0 {
+            let need = (N - self.len).min(rest.len());
+            self.buf[self.len..self.len + need].copy_from_slice(&rest[..need]);
+            self.len += need;
+            rest = &rest[need..];
+            if self.len < N {
+                return Ok(());
+            }
             self.len = 0;
-            (Some(self.buf), &bytes[need..])
-        } else {
-            (None, &bytes[need..])
+            f(self.buf, (before + need).saturating_sub(N))?;
         }
+        let start = before + (bytes.len() - rest.len());
+        let words = rest.chunks_exact(N);
+        let tail = words.remainder();
+        for (i, w) in words.enumerate() {
+            let mut a = [0u8; N];
+            a.copy_from_slice(w);
+            f(a, start + N * i)?;
+        }
+        self.buf[..tail.len()].copy_from_slice(tail);
+        self.len = tail.len();
+        Ok(())
     }
 
-    /// Keeps the tail (shorter than a word) for the next call.
-    #[inline]
-    pub fn stash(&mut self, tail: &[u8]) {
-        let n = tail.len().min(N);
-        self.buf[..n].copy_from_slice(&tail[..n]);
-        self.len = n;
-    }
-
+    /// Starts a new message: a partial word left over is dropped (the spec ignores it).
     pub fn clear(&mut self) {
         self.len = 0;
+        self.fed = 0;
     }
 }

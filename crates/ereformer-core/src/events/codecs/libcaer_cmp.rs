@@ -18,7 +18,6 @@ pub struct LibcaerCmpDecoder {
     width: u32,
     height: u32,
     carry: Carry<2>,
-    at: usize,
 }
 
 impl LibcaerCmpDecoder {
@@ -85,29 +84,13 @@ impl PayloadDecoder for LibcaerCmpDecoder {
         self.width = ctx.width;
         self.height = ctx.height;
         self.carry.clear();
-        self.at = 0;
     }
 
     fn feed(&mut self, bytes: &[u8], sink: &mut EventSink) -> Result<(), DecodeError> {
-        let before = self.at;
-        self.at += bytes.len();
-        let (head, rest) = self.carry.complete(bytes);
-        let used = bytes.len() - rest.len();
-        if let Some(w) = head {
-            self.word(
-                u16::from_le_bytes(w),
-                (before + used).saturating_sub(2),
-                sink,
-            )?;
-        }
-        let start = before + used;
-        let words = rest.chunks_exact(2);
-        let tail = words.remainder();
-        for (i, w) in words.enumerate() {
-            self.word(u16::from_le_bytes([w[0], w[1]]), start + 2 * i, sink)?;
-        }
-        self.carry.stash(tail);
-        Ok(())
+        let mut carry = self.carry;
+        let res = carry.words(bytes, |w, at| self.word(u16::from_le_bytes(w), at, sink));
+        self.carry = carry;
+        res
     }
 
     fn end_message(&mut self) {

@@ -38,19 +38,13 @@ impl PayloadDecoder for MonoDecoder {
     }
 
     fn feed(&mut self, bytes: &[u8], sink: &mut EventSink) -> Result<(), DecodeError> {
-        let (head, rest) = self.carry.complete(bytes);
-        if let Some(r) = head {
+        let mut carry = self.carry;
+        let res = carry.words(bytes, |r, _| {
             self.record(u64::from_le_bytes(r), sink);
-        }
-        let recs = rest.chunks_exact(8);
-        let tail = recs.remainder();
-        for r in recs {
-            let mut a = [0u8; 8];
-            a.copy_from_slice(r);
-            self.record(u64::from_le_bytes(a), sink);
-        }
-        self.carry.stash(tail);
-        Ok(())
+            Ok(())
+        });
+        self.carry = carry;
+        res
     }
 
     fn end_message(&mut self) {
