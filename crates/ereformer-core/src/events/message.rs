@@ -83,59 +83,99 @@ fn stamp_ns(sec: i64, nsec: u32) -> i64 {
         .saturating_add(nsec as i64)
 }
 
+/// The field reads both serializations share; they differ in alignment and in the header.
+trait FieldReader<'a> {
+    fn u8(&mut self, field: &'static str) -> Result<u8, DecodeError>;
+    fn u32(&mut self, field: &'static str) -> Result<u32, DecodeError>;
+    fn u64(&mut self, field: &'static str) -> Result<u64, DecodeError>;
+    fn string(&mut self, field: &'static str) -> Result<&'a str, DecodeError>;
+    fn byte_sequence(&mut self, field: &'static str) -> Result<&'a [u8], DecodeError>;
+    /// `std_msgs/Header`: (stamp in ns, frame_id). ROS 1 has a `seq` and an unsigned `secs`;
+    /// ROS 2 has no `seq` and a signed `sec`.
+    fn header(&mut self) -> Result<(i64, &'a str), DecodeError>;
+}
+
+impl<'a> FieldReader<'a> for CdrReader<'a> {
+    fn u8(&mut self, f: &'static str) -> Result<u8, DecodeError> {
+        CdrReader::u8(self, f)
+    }
+    fn u32(&mut self, f: &'static str) -> Result<u32, DecodeError> {
+        CdrReader::u32(self, f)
+    }
+    fn u64(&mut self, f: &'static str) -> Result<u64, DecodeError> {
+        CdrReader::u64(self, f)
+    }
+    fn string(&mut self, f: &'static str) -> Result<&'a str, DecodeError> {
+        CdrReader::string(self, f)
+    }
+    fn byte_sequence(&mut self, f: &'static str) -> Result<&'a [u8], DecodeError> {
+        CdrReader::byte_sequence(self, f)
+    }
+    fn header(&mut self) -> Result<(i64, &'a str), DecodeError> {
+        let sec = self.i32("header.stamp.sec")?;
+        let nsec = CdrReader::u32(self, "header.stamp.nanosec")?;
+        let frame_id = CdrReader::string(self, "header.frame_id")?;
+        Ok((stamp_ns(sec as i64, nsec), frame_id))
+    }
+}
+
+impl<'a> FieldReader<'a> for Ros1Reader<'a> {
+    fn u8(&mut self, f: &'static str) -> Result<u8, DecodeError> {
+        Ros1Reader::u8(self, f)
+    }
+    fn u32(&mut self, f: &'static str) -> Result<u32, DecodeError> {
+        Ros1Reader::u32(self, f)
+    }
+    fn u64(&mut self, f: &'static str) -> Result<u64, DecodeError> {
+        Ros1Reader::u64(self, f)
+    }
+    fn string(&mut self, f: &'static str) -> Result<&'a str, DecodeError> {
+        Ros1Reader::string(self, f)
+    }
+    fn byte_sequence(&mut self, f: &'static str) -> Result<&'a [u8], DecodeError> {
+        self.byte_array(f)
+    }
+    fn header(&mut self) -> Result<(i64, &'a str), DecodeError> {
+        let _seq = Ros1Reader::u32(self, "header.seq")?;
+        let sec = Ros1Reader::u32(self, "header.stamp.secs")?;
+        let nsec = Ros1Reader::u32(self, "header.stamp.nsecs")?;
+        let frame_id = Ros1Reader::string(self, "header.frame_id")?;
+        Ok((stamp_ns(sec as i64, nsec), frame_id))
+    }
+}
+
+fn event_packet<'a>(r: &mut impl FieldReader<'a>) -> Result<EventPacket<'a>, DecodeError> {
+    let (stamp_ns, frame_id) = r.header()?;
+    Ok(EventPacket {
+        stamp_ns,
+        frame_id,
+        height: r.u32("height")?,
+        width: r.u32("width")?,
+        seq: r.u64("seq")?,
+        time_base: r.u64("time_base")?,
+        encoding: r.string("encoding")?,
+        is_bigendian: r.u8("is_bigendian")? != 0,
+        events: r.byte_sequence("events")?,
+    })
+}
+
 /// Parses an EventPacket (§2.3) in either serialization.
 pub fn parse_event_packet(data: &[u8], ser: Serialization) -> Result<EventPacket<'_>, DecodeError> {
     match ser {
-        Serialization::Cdr => {
-            let mut r = CdrReader::new(data)?;
-            let sec = r.i32("header.stamp.sec")?;
-            let nsec = r.u32("header.stamp.nanosec")?;
-            let frame_id = r.string("header.frame_id")?;
-            let height = r.u32("height")?;
-            let width = r.u32("width")?;
-            let seq = r.u64("seq")?;
-            let time_base = r.u64("time_base")?;
-            let encoding = r.string("encoding")?;
-            let is_bigendian = r.u8("is_bigendian")? != 0;
-            let events = r.byte_sequence("events")?;
-            Ok(EventPacket {
-                stamp_ns: stamp_ns(sec as i64, nsec),
-                frame_id,
-                height,
-                width,
-                seq,
-                time_base,
-                encoding,
-                is_bigendian,
-                events,
-            })
-        }
-        Serialization::Ros1 => {
-            let mut r = Ros1Reader::new(data);
-            let _seq = r.u32("header.seq")?;
-            let sec = r.u32("header.stamp.secs")?;
-            let nsec = r.u32("header.stamp.nsecs")?;
-            let frame_id = r.string("header.frame_id")?;
-            let height = r.u32("height")?;
-            let width = r.u32("width")?;
-            let seq = r.u64("seq")?;
-            let time_base = r.u64("time_base")?;
-            let encoding = r.string("encoding")?;
-            let is_bigendian = r.u8("is_bigendian")? != 0;
-            let events = r.byte_array("events")?;
-            Ok(EventPacket {
-                stamp_ns: stamp_ns(sec as i64, nsec),
-                frame_id,
-                height,
-                width,
-                seq,
-                time_base,
-                encoding,
-                is_bigendian,
-                events,
-            })
-        }
+        Serialization::Cdr => event_packet(&mut CdrReader::new(data)?),
+        Serialization::Ros1 => event_packet(&mut Ros1Reader::new(data)),
     }
+}
+
+/// `header, height, width` of an EventArray.
+fn array_header<'a>(r: &mut impl FieldReader<'a>) -> Result<EventArrayHeader<'a>, DecodeError> {
+    let (stamp_ns, frame_id) = r.header()?;
+    Ok(EventArrayHeader {
+        stamp_ns,
+        frame_id,
+        height: r.u32("height")?,
+        width: r.u32("width")?,
+    })
 }
 
 #[inline(always)]
@@ -154,11 +194,8 @@ pub fn parse_event_array<'a>(
     match ser {
         Serialization::Cdr => {
             let mut r = CdrReader::new(data)?;
-            let sec = r.i32("header.stamp.sec")?;
-            let nsec = r.u32("header.stamp.nanosec")?;
-            let frame_id = r.string("header.frame_id")?;
-            let height = r.u32("height")?;
-            let width = r.u32("width")?;
+            let header = array_header(&mut r)?;
+            let (width, height) = (header.width, header.height);
             let n = r.sequence_len("events")?;
             // Each element needs at least 13 bytes: reject a hostile count before reserving.
             if n > r.remaining() / 13 + 1 {
@@ -186,21 +223,12 @@ pub fn parse_event_array<'a>(
                     height,
                 );
             }
-            Ok(EventArrayHeader {
-                stamp_ns: stamp_ns(sec as i64, nsec),
-                frame_id,
-                height,
-                width,
-            })
+            Ok(header)
         }
         Serialization::Ros1 => {
             let mut r = Ros1Reader::new(data);
-            let _seq = r.u32("header.seq")?;
-            let sec = r.u32("header.stamp.secs")?;
-            let nsec = r.u32("header.stamp.nsecs")?;
-            let frame_id = r.string("header.frame_id")?;
-            let height = r.u32("height")?;
-            let width = r.u32("width")?;
+            let header = array_header(&mut r)?;
+            let (width, height) = (header.width, header.height);
             let n = r.u32("events")? as usize;
             let at = r.position();
             let bytes = r.bytes(n.saturating_mul(13), "events")?;
@@ -230,12 +258,7 @@ pub fn parse_event_array<'a>(
                     height,
                 );
             }
-            Ok(EventArrayHeader {
-                stamp_ns: stamp_ns(sec as i64, nsec),
-                frame_id,
-                height,
-                width,
-            })
+            Ok(header)
         }
     }
 }
