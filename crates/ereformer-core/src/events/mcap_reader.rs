@@ -1,15 +1,16 @@
 //! Streaming MCAP container reader (spec `event-formats.md` §1).
 //!
-//! Records are parsed by the `mcap` crate (`mcap::parse_record`, `mcap::read::ChunkReader`,
-//! the sans-io `SummaryReader`); only the 9-byte record framing of the top level is walked here,
-//! because the crate's linear readers cannot do three things the spec needs (§1.4): report the
+//! Records are parsed by the `mcap` crate (`mcap::parse_record`, the sans-io `SummaryReader`);
+//! only the 9-byte record framing is walked here (top level and inside chunks), because the
+//! crate's linear readers cannot do three things the spec needs (§1.4): report the
 //! file offset of the record that failed, tell a cut-off file (warning, keep what was read) from
 //! a corrupt record length in a complete file (error), and check a hostile length against the
 //! bytes actually left before reading. Chunks are decompressed here with the same `zstd`/`lz4`
 //! crates the `mcap` crate uses, into a buffer that grows with the data actually produced and
 //! never past the declared (and capped) `uncompressed_size`: the crate's chunk reader would
-//! reserve whatever an inner record length claims, which a hostile file controls. The CRC is
-//! checked before any record of the chunk is yielded (a stored CRC of 0 means none).
+//! reserve whatever an inner record length claims, which a hostile file controls, and it parses
+//! every opcode (its Attachment parser panics on a crafted body). The CRC is checked before any
+//! record of the chunk is yielded (a stored CRC of 0 means none).
 //!
 //! Memory: one record body (the largest record read so far) plus one decompressed chunk and its
 //! records, whatever the file length. [`McapReader::buffered_bytes`] reports it.
@@ -18,7 +19,7 @@ use std::collections::VecDeque;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
-use mcap::records::{op, ChunkHeader, Record};
+use mcap::records::{op, Record};
 
 use super::error::EventsError;
 
@@ -161,16 +162,33 @@ enum State {
     Done,
 }
 
-/// Streams the Schema, Channel and Message records of an MCAP file front to back, through
-/// chunks, using only the data section (the summary is an optimisation, spec §1.3).
-pub struct McapReader<R> {
-    src: R,
+/// What [`McapDecoder::next_event`] asks for or gives.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum McapEvent {
+    /// The next Schema, Channel or Message record.
+    Item(McapItem),
+    /// Feed at least this many more bytes (or call [`McapDecoder::finish_input`]).
+    NeedData(usize),
+    /// The end of the data section, or a truncation point (with a [`Warning::Truncated`]).
+    End,
+}
+
+/// The sans-io core of the container reader: fed byte slices in file order, it yields the
+/// Schema, Channel and Message records of the data section, through chunks. Files, streams and
+/// bindings share it; [`McapReader`] drives it from any `Read`.
+///
+/// It holds at most one top-level record (plus what was fed past it) and one decompressed
+/// chunk with its records.
+pub struct McapDecoder {
     file: PathBuf,
     opts: McapOptions,
     end: FileEnd,
-    pos: u64,
     state: State,
-    body: Vec<u8>,
+    /// File offset of `buf[start]`.
+    pos: u64,
+    buf: Vec<u8>,
+    start: usize,
+    input_done: bool,
     chunk_buf: Vec<u8>,
     pending: VecDeque<McapItem>,
     pending_bytes: usize,
@@ -179,33 +197,21 @@ pub struct McapReader<R> {
     peak_buffered: usize,
 }
 
-impl McapReader<std::io::BufReader<std::fs::File>> {
-    /// Opens a file on disk.
-    pub fn open(path: &Path, opts: McapOptions) -> Result<Self, EventsError> {
-        let io = |source| EventsError::Io {
-            file: path.to_path_buf(),
-            source,
-        };
-        let mut f =
-            std::io::BufReader::with_capacity(1 << 16, std::fs::File::open(path).map_err(io)?);
-        let end = FileEnd::probe(&mut f).map_err(io)?;
-        Ok(Self::with_end(f, path, end, opts))
-    }
-}
-
-impl<R: Read> McapReader<R> {
-    /// A reader over any byte source positioned at the file's start. `end` tells what is known
-    /// about the end of the file; for a pure stream pass `FileEnd::default()`, and a record
-    /// that runs past the end of the stream is then taken as the truncation point.
-    pub fn with_end(src: R, name: &Path, end: FileEnd, opts: McapOptions) -> Self {
+impl McapDecoder {
+    /// A decoder for the file called `name` (used in messages). `end` tells what is known about
+    /// the end of the file; for a pure stream pass `FileEnd::default()`, and a record that runs
+    /// past the end of the input is then the truncation point unless the input ends with the
+    /// magic.
+    pub fn new(name: &Path, end: FileEnd, opts: McapOptions) -> Self {
         Self {
-            src,
             file: name.to_path_buf(),
             opts,
             end,
-            pos: 0,
             state: State::Magic,
-            body: Vec::new(),
+            pos: 0,
+            buf: Vec::new(),
+            start: 0,
+            input_done: false,
             chunk_buf: Vec::new(),
             pending: VecDeque::new(),
             pending_bytes: 0,
@@ -213,6 +219,20 @@ impl<R: Read> McapReader<R> {
             skipped_chunks: 0,
             peak_buffered: 0,
         }
+    }
+
+    /// Appends the next bytes of the file.
+    pub fn feed(&mut self, bytes: &[u8]) {
+        if self.start > 0 && self.start >= self.buf.len() / 2 {
+            self.buf.drain(..self.start);
+            self.start = 0;
+        }
+        self.buf.extend_from_slice(bytes);
+    }
+
+    /// No more bytes will come: an incomplete record is then a truncation point.
+    pub fn finish_input(&mut self) {
+        self.input_done = true;
     }
 
     pub fn file(&self) -> &Path {
@@ -235,10 +255,9 @@ impl<R: Read> McapReader<R> {
         self.skipped_chunks
     }
 
-    /// Bytes the reader holds now: record and chunk buffers and the queued records of the
-    /// current chunk.
+    /// Bytes held now: input buffer, decompressed chunk and the queued records of that chunk.
     pub fn buffered_bytes(&self) -> usize {
-        self.body.capacity() + self.chunk_buf.capacity() + self.pending_bytes
+        self.buf.capacity() + self.chunk_buf.capacity() + self.pending_bytes
     }
 
     /// The largest [`Self::buffered_bytes`] seen so far.
@@ -251,29 +270,20 @@ impl<R: Read> McapReader<R> {
         self.pos
     }
 
-    fn io_err(&self, source: std::io::Error) -> EventsError {
-        EventsError::Io {
-            file: self.file.clone(),
-            source,
-        }
+    fn available(&self) -> &[u8] {
+        &self.buf[self.start..]
     }
 
-    /// Reads up to `buf.len()` bytes, fewer only at end of input.
-    fn read_full(&mut self, buf: &mut [u8]) -> Result<usize, EventsError> {
-        let mut n = 0;
-        while n < buf.len() {
-            match self.src.read(&mut buf[n..]) {
-                Ok(0) => break,
-                Ok(k) => n += k,
-                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) => return Err(self.io_err(e)),
-            }
-        }
-        Ok(n)
+    fn consume(&mut self, n: usize) {
+        self.start += n;
+        self.pos += n as u64;
     }
 
     fn truncated(&mut self, offset: u64) {
-        let file_len = self.end.file_len.unwrap_or(self.pos);
+        let file_len = self
+            .end
+            .file_len
+            .unwrap_or(self.pos + self.available().len() as u64);
         log::warn!(
             "{}: truncated at record offset {offset} ({file_len} bytes)",
             self.file.display()
@@ -291,10 +301,10 @@ impl<R: Read> McapReader<R> {
         }
     }
 
-    /// The next Schema, Channel or Message record in file order; `None` at the end of the data
-    /// section (or at a truncation point, with a [`Warning::Truncated`]).
-    pub fn next_item(&mut self) -> Result<Option<McapItem>, EventsError> {
-        let result = self.next_item_inner();
+    /// The next step. After an error the decoder is done.
+    pub fn next_event(&mut self) -> Result<McapEvent, EventsError> {
+        let result = self.next_event_inner();
+        self.peak_buffered = self.peak_buffered.max(self.buffered_bytes());
         if result.is_err() {
             self.state = State::Done;
             self.pending.clear();
@@ -303,55 +313,59 @@ impl<R: Read> McapReader<R> {
         result
     }
 
-    fn next_item_inner(&mut self) -> Result<Option<McapItem>, EventsError> {
+    fn next_event_inner(&mut self) -> Result<McapEvent, EventsError> {
         loop {
             if let Some(item) = self.pending.pop_front() {
                 if let McapItem::Message(m) = &item {
                     self.pending_bytes = self.pending_bytes.saturating_sub(m.data.len());
                 }
-                return Ok(Some(item));
+                return Ok(McapEvent::Item(item));
             }
             match self.state {
-                State::Done => return Ok(None),
+                State::Done => return Ok(McapEvent::End),
                 State::Magic => {
-                    let mut magic = [0u8; 8];
-                    let n = self.read_full(&mut magic)?;
-                    if n < 8 || &magic != MAGIC {
+                    let have = self.available().len();
+                    if have < MAGIC.len() && !self.input_done {
+                        return Ok(McapEvent::NeedData(MAGIC.len() - have));
+                    }
+                    if have < MAGIC.len() || &self.available()[..MAGIC.len()] != MAGIC {
                         return Err(EventsError::BadMagic {
                             file: self.file.clone(),
                             offset: 0,
                         });
                     }
-                    self.pos = 8;
+                    self.consume(MAGIC.len());
                     self.state = State::Records;
                 }
-                State::Records => {
-                    if let Some(item) = self.next_record()? {
-                        return Ok(Some(item));
-                    }
-                }
+                State::Records => match self.next_record()? {
+                    Step::Item(item) => return Ok(McapEvent::Item(item)),
+                    Step::Need(n) => return Ok(McapEvent::NeedData(n)),
+                    Step::Continue => {}
+                },
             }
         }
     }
 
-    /// Reads one top-level record; returns an item for Schema/Channel/Message, queues chunk
-    /// contents, or returns `None` after handling anything else.
-    fn next_record(&mut self) -> Result<Option<McapItem>, EventsError> {
+    /// Handles one top-level record if it is all there.
+    fn next_record(&mut self) -> Result<Step, EventsError> {
         let offset = self.pos;
-        let mut prefix = [0u8; PREFIX_LEN as usize];
-        let n = self.read_full(&mut prefix)?;
-        if n < prefix.len() {
+        let have = self.available().len();
+        if have < PREFIX_LEN as usize {
+            if !self.input_done {
+                return Ok(Step::Need(PREFIX_LEN as usize - have));
+            }
             // No Footer and no end magic were reached: the recording was cut off here.
             self.truncated(offset);
-            return Ok(None);
+            return Ok(Step::Continue);
         }
+        let prefix = &self.available()[..PREFIX_LEN as usize];
         let opcode = prefix[0];
         let mut len_bytes = [0u8; 8];
         len_bytes.copy_from_slice(&prefix[1..9]);
         let length = u64::from_le_bytes(len_bytes);
         let body_start = offset + PREFIX_LEN;
 
-        // Spec §1.4: check the length against what is left before reading or allocating.
+        // Spec §1.4: check the length against what is left before buffering or allocating.
         if let Some(file_len) = self.end.file_len {
             let left_in_file = file_len.saturating_sub(body_start);
             if self.end.ends_with_magic {
@@ -376,7 +390,7 @@ impl<R: Read> McapReader<R> {
                 }
             } else if length > left_in_file {
                 self.truncated(offset);
-                return Ok(None);
+                return Ok(Step::Continue);
             }
         } else if length > self.opts.max_record_bytes {
             return Err(EventsError::RecordLengthOutOfBounds {
@@ -389,41 +403,47 @@ impl<R: Read> McapReader<R> {
             });
         }
 
-        self.body.clear();
-        let got = (&mut self.src)
-            .take(length)
-            .read_to_end(&mut self.body)
-            .map_err(|e| EventsError::Io {
-                file: self.file.clone(),
-                source: e,
-            })?;
-        if (got as u64) < length {
-            // A stream whose last bytes are the magic was complete: the length is corrupt.
-            if self.end.file_len.is_none() && self.body.ends_with(MAGIC) {
+        // Fits in usize: bounded by the file length or by max_record_bytes above.
+        let need = PREFIX_LEN as usize + length as usize;
+        if have < need {
+            if !self.input_done {
+                return Ok(Step::Need(need - have));
+            }
+            // An input whose last bytes are the magic was complete: the length is corrupt.
+            if self.end.file_len.is_none() && self.available().ends_with(MAGIC) {
                 return Err(EventsError::RecordLengthOutOfBounds {
                     file: self.file.clone(),
                     offset,
                     opcode,
                     length,
-                    available: got as u64,
+                    available: (have - PREFIX_LEN as usize) as u64,
                     limit: "the end of the stream",
                 });
             }
             self.truncated(offset);
-            return Ok(None);
+            return Ok(Step::Continue);
         }
-        self.pos = body_start + length;
 
+        let buf = std::mem::take(&mut self.buf);
+        let body = &buf[self.start + PREFIX_LEN as usize..self.start + need];
+        let result = self.handle_record(opcode, offset, body);
+        self.buf = buf;
+        self.consume(need);
+        result
+    }
+
+    fn handle_record(&mut self, opcode: u8, offset: u64, body: &[u8]) -> Result<Step, EventsError> {
         match opcode {
             op::SCHEMA | op::CHANNEL | op::MESSAGE => {
-                let body = std::mem::take(&mut self.body);
-                let item = parse_data_record(opcode, &body, offset)
-                    .map_err(|e| self.bad_record(offset, opcode, e));
-                self.body = body;
-                item
+                match parse_data_record(opcode, body, offset)
+                    .map_err(|e| self.bad_record(offset, opcode, e))?
+                {
+                    Some(item) => Ok(Step::Item(item)),
+                    None => Ok(Step::Continue),
+                }
             }
             op::CHUNK => {
-                match self.read_chunk(offset) {
+                match self.read_chunk_body(offset, body) {
                     Ok(()) => {}
                     Err(e) if self.opts.lenient && e.is_skippable_chunk_error() => {
                         log::warn!("{e}");
@@ -437,24 +457,16 @@ impl<R: Read> McapReader<R> {
                     }
                     Err(e) => return Err(e),
                 }
-                self.peak_buffered = self.peak_buffered.max(self.buffered_bytes());
-                Ok(None)
+                Ok(Step::Continue)
             }
             // The data section ends here; the summary repeats what was streamed.
             op::DATA_END | op::FOOTER => {
                 self.state = State::Done;
-                Ok(None)
+                Ok(Step::Continue)
             }
             // Header, MessageIndex, Attachment, Metadata, indexes, unknown opcodes: skipped.
-            _ => Ok(None),
+            _ => Ok(Step::Continue),
         }
-    }
-
-    fn read_chunk(&mut self, offset: u64) -> Result<(), EventsError> {
-        let body = std::mem::take(&mut self.body);
-        let result = self.read_chunk_body(offset, &body);
-        self.body = body;
-        result
     }
 
     fn read_chunk_body(&mut self, offset: u64, body: &[u8]) -> Result<(), EventsError> {
@@ -543,6 +555,118 @@ impl<R: Read> McapReader<R> {
     }
 }
 
+enum Step {
+    Item(McapItem),
+    Need(usize),
+    Continue,
+}
+
+/// Streams the Schema, Channel and Message records of an MCAP file front to back, through
+/// chunks, using only the data section (the summary is an optimisation, spec §1.3): a
+/// [`McapDecoder`] fed from any `Read`.
+pub struct McapReader<R> {
+    src: R,
+    dec: McapDecoder,
+    scratch: Vec<u8>,
+}
+
+/// Bytes read from the source at a time.
+const READ_SIZE: usize = 64 * 1024;
+
+impl McapReader<std::io::BufReader<std::fs::File>> {
+    /// Opens a file on disk.
+    pub fn open(path: &Path, opts: McapOptions) -> Result<Self, EventsError> {
+        let io = |source| EventsError::Io {
+            file: path.to_path_buf(),
+            source,
+        };
+        let mut f =
+            std::io::BufReader::with_capacity(READ_SIZE, std::fs::File::open(path).map_err(io)?);
+        let end = FileEnd::probe(&mut f).map_err(io)?;
+        Ok(Self::with_end(f, path, end, opts))
+    }
+}
+
+impl<R: Read> McapReader<R> {
+    /// A reader over any byte source positioned at the file's start (see [`McapDecoder::new`]
+    /// for `end`).
+    pub fn with_end(src: R, name: &Path, end: FileEnd, opts: McapOptions) -> Self {
+        Self {
+            src,
+            dec: McapDecoder::new(name, end, opts),
+            scratch: Vec::new(),
+        }
+    }
+
+    pub fn file(&self) -> &Path {
+        self.dec.file()
+    }
+
+    pub fn file_end(&self) -> FileEnd {
+        self.dec.file_end()
+    }
+
+    pub fn warnings(&self) -> &[Warning] {
+        self.dec.warnings()
+    }
+
+    pub fn take_warnings(&mut self) -> Vec<Warning> {
+        self.dec.take_warnings()
+    }
+
+    pub fn skipped_chunks(&self) -> u64 {
+        self.dec.skipped_chunks()
+    }
+
+    /// Bytes the reader holds now (decoder buffers and the read buffer).
+    pub fn buffered_bytes(&self) -> usize {
+        self.dec.buffered_bytes() + self.scratch.capacity()
+    }
+
+    /// The largest [`Self::buffered_bytes`] seen so far.
+    pub fn peak_buffered_bytes(&self) -> usize {
+        self.dec.peak_buffered_bytes() + self.scratch.capacity()
+    }
+
+    /// File offset of the next record.
+    pub fn position(&self) -> u64 {
+        self.dec.position()
+    }
+
+    /// The next Schema, Channel or Message record in file order; `None` at the end of the data
+    /// section (or at a truncation point, with a [`Warning::Truncated`]).
+    pub fn next_item(&mut self) -> Result<Option<McapItem>, EventsError> {
+        loop {
+            match self.dec.next_event()? {
+                McapEvent::Item(item) => return Ok(Some(item)),
+                McapEvent::End => return Ok(None),
+                McapEvent::NeedData(_) => {
+                    if self.scratch.is_empty() {
+                        self.scratch = vec![0; READ_SIZE];
+                    }
+                    let n = loop {
+                        match self.src.read(&mut self.scratch) {
+                            Ok(n) => break n,
+                            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                            Err(source) => {
+                                return Err(EventsError::Io {
+                                    file: self.dec.file().to_path_buf(),
+                                    source,
+                                })
+                            }
+                        }
+                    };
+                    if n == 0 {
+                        self.dec.finish_input();
+                    } else {
+                        self.dec.feed(&self.scratch[..n]);
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Decompresses a zstd or lz4 (frame) chunk into `out`, reading at most `declared + 1` bytes of
 /// output so a lying header shows as a size mismatch instead of unbounded growth.
 fn decompress(
@@ -585,59 +709,88 @@ fn parse_data_record(opcode: u8, body: &[u8], offset: u64) -> Result<Option<Mcap
     }
 }
 
-/// Walks the records of a verified, decompressed chunk with the crate's `ChunkReader` and queues
-/// its Schema, Channel and Message records.
+/// Walks the records of a verified, decompressed chunk and queues its Schema, Channel and
+/// Message records. The framing is walked here rather than with the crate's `ChunkReader`,
+/// which parses every opcode it meets: its Attachment parser panics on a crafted body (see the
+/// test below), and a chunk may only hold Schema, Channel and Message records (spec §1.2), so
+/// only those reach `mcap::parse_record`.
 fn queue_chunk_records(
     records: &[u8],
     offset: u64,
     out: &mut VecDeque<McapItem>,
     out_bytes: &mut usize,
 ) -> Result<(), String> {
-    // Already decompressed and CRC-checked: hand the crate a plain chunk without a CRC.
-    let header = ChunkHeader {
-        message_start_time: 0,
-        message_end_time: 0,
-        uncompressed_size: records.len() as u64,
-        uncompressed_crc: 0,
-        compression: String::new(),
-        compressed_size: records.len() as u64,
-    };
-    let reader = mcap::read::ChunkReader::new(header, records).map_err(|e| e.to_string())?;
-    for record in reader {
-        let item = match record.map_err(|e| e.to_string())? {
-            Record::Schema { header, .. } => McapItem::Schema(SchemaRecord {
-                id: header.id,
-                name: header.name,
-                encoding: header.encoding,
-            }),
-            Record::Channel(c) => McapItem::Channel(ChannelRecord {
-                id: c.id,
-                schema_id: c.schema_id,
-                topic: c.topic,
-                message_encoding: c.message_encoding,
-            }),
-            Record::Message { header, data } => {
-                *out_bytes += data.len();
-                McapItem::Message(MessageRecord {
-                    channel_id: header.channel_id,
-                    sequence: header.sequence,
-                    log_time: header.log_time,
-                    publish_time: header.publish_time,
-                    data: data.into_owned(),
-                    offset,
-                })
-            }
-            _ => continue,
+    let mut pos = 0usize;
+    while pos < records.len() {
+        let rest = &records[pos..];
+        let Some((prefix, after)) = rest.split_first_chunk::<9>() else {
+            return Err(format!(
+                "{} trailing bytes at chunk byte {pos}, fewer than a record prefix",
+                rest.len()
+            ));
         };
-        out.push_back(item);
+        let opcode = prefix[0];
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&prefix[1..]);
+        let len = u64::from_le_bytes(len_bytes);
+        if len > after.len() as u64 {
+            return Err(format!(
+                "record (opcode {opcode:#04x}) at chunk byte {pos} declares length {len}, but \
+                 only {} bytes remain",
+                after.len()
+            ));
+        }
+        let body = &after[..len as usize];
+        if matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE) {
+            let item = parse_data_record(opcode, body, offset)
+                .map_err(|e| format!("record (opcode {opcode:#04x}) at chunk byte {pos}: {e}"))?;
+            if let Some(item) = item {
+                if let McapItem::Message(m) = &item {
+                    *out_bytes += m.data.len();
+                }
+                out.push_back(item);
+            }
+        }
+        pos += 9 + len as usize;
     }
     Ok(())
 }
 
+/// Whether the summary section (from `summary_start` to the Footer) is well framed and holds no
+/// record the crate's `SummaryReader` could choke on: it parses every record it meets, and its
+/// Attachment parser panics on a crafted body. Attachments never belong in a summary.
+fn summary_is_safe<R: Read + Seek>(src: &mut R, end: &FileEnd) -> Option<bool> {
+    let file_len = end.file_len?;
+    let footer_at = file_len.checked_sub(8 + FOOTER_RECORD_LEN)?;
+    let mut pos = end.summary_start;
+    src.seek(SeekFrom::Start(pos)).ok()?;
+    while pos < footer_at {
+        let mut prefix = [0u8; 9];
+        src.read_exact(&mut prefix).ok()?;
+        let mut len_bytes = [0u8; 8];
+        len_bytes.copy_from_slice(&prefix[1..]);
+        let len = u64::from_le_bytes(len_bytes);
+        if prefix[0] == op::ATTACHMENT || len > footer_at.saturating_sub(pos + 9) {
+            return Some(false);
+        }
+        pos += 9 + len;
+        src.seek(SeekFrom::Start(pos)).ok()?;
+    }
+    Some(pos == footer_at)
+}
+
 /// Schemas, channels and per-channel message counts from the summary section, read with the
 /// crate's sans-io `SummaryReader`. `None` when the file has no (readable) summary.
-pub fn read_summary<R: Read + Seek>(src: &mut R) -> Option<mcap::Summary> {
+pub fn read_summary<R: Read + Seek>(src: &mut R, end: &FileEnd) -> Option<mcap::Summary> {
     use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    if !end.ends_with_magic || end.summary_start == 0 {
+        return None;
+    }
+    let safe = summary_is_safe(src, end);
+    src.seek(SeekFrom::Start(0)).ok()?;
+    if safe != Some(true) {
+        return None;
+    }
     let file_len = src.seek(SeekFrom::End(0)).ok()?;
     let mut reader = SummaryReader::new_with_options(
         SummaryReaderOptions::default()
@@ -744,5 +897,25 @@ mod tests {
             res.unwrap_err().kind(),
             "chunk_uncompressed_size_out_of_bounds"
         );
+    }
+
+    #[test]
+    fn records_other_than_schema_channel_message_inside_a_chunk_are_not_parsed() {
+        // A 32-byte Attachment body whose header fills it: the crate's attachment parser would
+        // slice past its CRC field. Chunks hold only Schema/Channel/Message (spec §1.2).
+        let mut att = Vec::new();
+        att.extend(0u64.to_le_bytes());
+        att.extend(0u64.to_le_bytes());
+        att.extend(0u32.to_le_bytes());
+        att.extend(0u32.to_le_bytes());
+        att.extend(0u64.to_le_bytes());
+        let mut records = vec![op::ATTACHMENT];
+        records.extend((att.len() as u64).to_le_bytes());
+        records.extend(att);
+        let mut q = VecDeque::new();
+        let mut n = 0;
+        let res =
+            std::panic::catch_unwind(move || queue_chunk_records(&records, 0, &mut q, &mut n));
+        assert!(res.is_ok(), "panicked");
     }
 }

@@ -114,18 +114,38 @@ impl Registry {
     }
 }
 
-/// Scans a whole file for its channels and message counts (no payload decoding).
+/// Per-channel message counts from the summary's Statistics record.
+pub(crate) fn summary_counts(summary: &mcap::Summary) -> HashMap<u16, u64> {
+    summary
+        .stats
+        .as_ref()
+        .map(|st| {
+            st.channel_message_counts
+                .iter()
+                .map(|(k, v)| (*k, *v))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Scans a file for its channels and message counts (no payload decoding). On damage it keeps
+/// what was read before it, and returns the error beside it.
 fn scan_topics<R: Read>(
     mut mcap: McapReader<R>,
-) -> Result<(Registry, HashMap<u16, u64>), EventsError> {
+) -> (Registry, HashMap<u16, u64>, Option<EventsError>) {
     let mut reg = Registry::default();
     let mut counts: HashMap<u16, u64> = HashMap::new();
-    while let Some(item) = mcap.next_item()? {
-        if let Some(m) = reg.note(item) {
-            *counts.entry(m.channel_id).or_default() += 1;
+    loop {
+        match mcap.next_item() {
+            Ok(Some(item)) => {
+                if let Some(m) = reg.note(item) {
+                    *counts.entry(m.channel_id).or_default() += 1;
+                }
+            }
+            Ok(None) => return (reg, counts, None),
+            Err(e) => return (reg, counts, Some(e)),
         }
     }
-    Ok((reg, counts))
 }
 
 /// The decoded events of one topic, one [`EventBatch`] per message, in stream order.
@@ -133,14 +153,18 @@ fn scan_topics<R: Read>(
 /// Memory stays bounded by the largest chunk whatever the file length. Errors carry the file,
 /// offset and topic; after an error the iterator ends.
 ///
-/// ```no_run
+/// ```
 /// use ereformer_core::events::{EventReader, ReaderOptions};
-/// let mut reader = EventReader::open("rec.mcap".as_ref(), ReaderOptions::default())?;
+/// # let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/fixtures/evt3_vga_cdr.mcap"));
+/// # if !path.exists() { return Ok(()); }
+/// let mut reader = EventReader::open(path, ReaderOptions::default())?;
+/// assert_eq!(reader.sensor_size()?, Some((640, 480)));
 /// let mut n = 0;
 /// for batch in &mut reader {
 ///     n += batch?.events.len();
 /// }
-/// println!("{n} events on {}", reader.topic().topic);
+/// assert_eq!(n, 65_998);
+/// assert_eq!(reader.topic().topic, "/event_camera/events");
 /// # Ok::<(), ereformer_core::events::EventsError>(())
 /// ```
 pub struct EventReader<R> {
@@ -153,6 +177,7 @@ pub struct EventReader<R> {
     stats: ReaderStats,
     warnings: Vec<Warning>,
     first_stamp_minus_first_t: Option<i64>,
+    channel_is_chosen: HashMap<u16, bool>,
     done: bool,
 }
 
@@ -186,39 +211,21 @@ impl<R: Read + Seek> EventReader<R> {
         };
         let end = FileEnd::probe(&mut src).map_err(io)?;
         let summary = if end.ends_with_magic && end.summary_start > 0 {
-            read_summary(&mut src)
+            read_summary(&mut src, &end)
         } else {
             None
         };
-        let ((registry, counts), scan_err) = match &summary {
+        let (registry, counts, scan_err) = match &summary {
             Some(s) if !s.channels.is_empty() => {
-                let counts = s
-                    .stats
-                    .as_ref()
-                    .map(|st| {
-                        st.channel_message_counts
-                            .iter()
-                            .map(|(k, v)| (*k, *v))
-                            .collect()
-                    })
-                    .unwrap_or_default();
-                ((Registry::from_summary(s), counts), None)
+                (Registry::from_summary(s), summary_counts(s), None)
             }
             _ => {
-                let scan = McapReader::with_end(&mut src, name, end, mcap_opts.clone());
-                let res = scan_topics(scan);
+                // A damaged file: choose from what could be read; streaming then reports the
+                // damage where it is.
+                let scan =
+                    scan_topics(McapReader::with_end(&mut src, name, end, mcap_opts.clone()));
                 src.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
-                match res {
-                    Ok(r) => (r, None),
-                    // A damaged file: choose from what could be read; streaming then reports
-                    // the damage where it is.
-                    Err(e) => {
-                        let partial = McapReader::with_end(&mut src, name, end, mcap_opts.clone());
-                        let r = scan_until_error(partial);
-                        src.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
-                        (r, Some(e))
-                    }
-                }
+                scan
             }
         };
         let candidates = registry.candidates(&counts);
@@ -235,17 +242,6 @@ impl<R: Read + Seek> EventReader<R> {
         let mcap = McapReader::with_end(src, name, end, mcap_opts);
         Ok(Self::with_parts(mcap, registry, decoder, Some(meta.topic)))
     }
-}
-
-fn scan_until_error<R: Read>(mut mcap: McapReader<R>) -> (Registry, HashMap<u16, u64>) {
-    let mut reg = Registry::default();
-    let mut counts: HashMap<u16, u64> = HashMap::new();
-    while let Ok(Some(item)) = mcap.next_item() {
-        if let Some(m) = reg.note(item) {
-            *counts.entry(m.channel_id).or_default() += 1;
-        }
-    }
-    (reg, counts)
 }
 
 impl<R: Read> EventReader<R> {
@@ -307,6 +303,7 @@ impl<R: Read> EventReader<R> {
             stats: ReaderStats::default(),
             warnings: Vec::new(),
             first_stamp_minus_first_t: None,
+            channel_is_chosen: HashMap::new(),
             done: false,
         }
     }
@@ -392,6 +389,33 @@ impl<R: Read> EventReader<R> {
         }
     }
 
+    /// Whether a channel carries the chosen topic (cached per channel id); notes other event
+    /// topics as a warning once.
+    fn is_chosen(&mut self, channel_id: u16) -> bool {
+        if let Some(&chosen) = self.channel_is_chosen.get(&channel_id) {
+            return chosen;
+        }
+        let Some(meta) = self.registry.meta(channel_id) else {
+            return false;
+        };
+        let chosen = Some(&meta.topic) == self.chosen.as_ref();
+        if !chosen && MessageKind::from_schema_name(&meta.schema).is_some() {
+            let w = format!(
+                "another event topic {} ({}) is not read",
+                meta.topic, meta.schema
+            );
+            if !self
+                .warnings
+                .iter()
+                .any(|x| matches!(x, Warning::Other(s) if *s == w))
+            {
+                self.warnings.push(Warning::Other(w));
+            }
+        }
+        self.channel_is_chosen.insert(channel_id, chosen);
+        chosen
+    }
+
     fn next_batch(&mut self) -> Option<Result<EventBatch, EventsError>> {
         if let Some(b) = self.peeked.take() {
             return Some(Ok(b));
@@ -412,23 +436,11 @@ impl<R: Read> EventReader<R> {
                 }
             };
             let Some(msg) = self.registry.note(item) else {
+                // A new schema or channel may change what a channel id means.
+                self.channel_is_chosen.clear();
                 continue;
             };
-            let Some(meta) = self.registry.meta(msg.channel_id) else {
-                continue;
-            };
-            if Some(&meta.topic) != self.chosen.as_ref() {
-                if MessageKind::from_schema_name(&meta.schema).is_some()
-                    && !self
-                        .warnings
-                        .iter()
-                        .any(|w| matches!(w, Warning::Other(s) if s.contains(&meta.topic)))
-                {
-                    self.warnings.push(Warning::Other(format!(
-                        "another event topic {} ({}) is not read",
-                        meta.topic, meta.schema
-                    )));
-                }
+            if !self.is_chosen(msg.channel_id) {
                 continue;
             }
             match self.decoder.decode(&msg) {
