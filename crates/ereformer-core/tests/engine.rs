@@ -71,6 +71,7 @@ fn batch_elements_keep_their_own_states() {
 fn any_input_size_runs() {
     let mut engine = tiny_engine().with_settings(EngineConfig {
         on_size_change: SizeChangePolicy::Reset,
+        ..EngineConfig::default()
     });
     for (h, w) in [(260, 346), (40, 72), (16, 16), (1, 1), (7, 9)] {
         let x = Tensor::<4>::ones([1, 3, h, w], &device()).mul_scalar(0.5);

@@ -8,7 +8,7 @@ use std::collections::BTreeSet;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use common::{golden, max_abs, max_abs_diff, read_safetensors, GoldenTensor};
-use ereformer_core::engine::{Engine, LoadOptions};
+use ereformer_core::engine::{BackendPath, Engine, EngineConfig, LoadOptions};
 use ereformer_core::model::Trace;
 
 fn device() -> Device {
@@ -24,9 +24,15 @@ fn input_tensor(t: &GoldenTensor) -> Tensor<4> {
 }
 
 /// Runs the engine over the golden run's steps and checks every golden tensor it recorded.
-fn check_run(checkpoint: &str, golden_file: &str, steps: usize) {
-    let mut engine =
-        Engine::load(golden(checkpoint), &LoadOptions::default(), &device()).expect("load");
+/// Every golden tensor must be recorded by both paths (the native path records the same names).
+fn check_run(checkpoint: &str, golden_file: &str, steps: usize, path: BackendPath) {
+    let mut engine = Engine::load(golden(checkpoint), &LoadOptions::default(), &device())
+        .expect("load")
+        .with_settings(EngineConfig {
+            backend_path: path,
+            ..EngineConfig::default()
+        });
+    assert_eq!(engine.uses_native_path(), path == BackendPath::Native);
     let golden = read_safetensors(&golden(golden_file));
     let mut checked = BTreeSet::new();
     let mut worst = (0.0f32, String::new());
@@ -71,29 +77,29 @@ fn check_run(checkpoint: &str, golden_file: &str, steps: usize) {
         "golden tensors never compared: {missed:?}"
     );
     eprintln!(
-        "{golden_file} via {checkpoint}: {} tensors, worst relative {:e} ({})",
+        "{golden_file} via {checkpoint} ({path:?}): {} tensors, worst relative {:e} ({})",
         checked.len(),
         worst.0,
         worst.1
     );
 }
 
-#[test]
-fn pth_checkpoint_matches_golden_48x80() {
-    check_run("tiny.pth.tar", "tiny.golden.safetensors", 3);
+macro_rules! parity_tests {
+    ($($name:ident: $ckpt:expr, $file:expr, $steps:expr;)*) => {
+        mod burn_path {
+            use super::*;
+            $(#[test] fn $name() { check_run($ckpt, $file, $steps, BackendPath::Burn) })*
+        }
+        mod native_path {
+            use super::*;
+            $(#[test] fn $name() { check_run($ckpt, $file, $steps, BackendPath::Native) })*
+        }
+    };
 }
 
-#[test]
-fn safetensors_checkpoint_matches_golden_48x80() {
-    check_run("tiny.safetensors", "tiny.golden.safetensors", 3);
-}
-
-#[test]
-fn pth_checkpoint_matches_golden_64x96() {
-    check_run("tiny.pth.tar", "tiny.golden64x96.safetensors", 2);
-}
-
-#[test]
-fn safetensors_checkpoint_matches_golden_64x96() {
-    check_run("tiny.safetensors", "tiny.golden64x96.safetensors", 2);
+parity_tests! {
+    pth_checkpoint_matches_golden_48x80: "tiny.pth.tar", "tiny.golden.safetensors", 3;
+    safetensors_checkpoint_matches_golden_48x80: "tiny.safetensors", "tiny.golden.safetensors", 3;
+    pth_checkpoint_matches_golden_64x96: "tiny.pth.tar", "tiny.golden64x96.safetensors", 2;
+    safetensors_checkpoint_matches_golden_64x96: "tiny.safetensors", "tiny.golden64x96.safetensors", 2;
 }

@@ -7,6 +7,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use ndarray::{Array4, ArrayView4};
 use serde_json::Value;
 
+use std::sync::OnceLock;
+
+use crate::model::cpu::{CpuNetwork, CpuResolution, CpuState, CpuTrace, Workspace};
 use crate::model::{Ereformer, EreformerConfig, RecurrentState, Resolution, Trace};
 use crate::weights::{Checkpoint, WeightsError};
 
@@ -47,9 +50,43 @@ pub struct LoadOptions {
     pub overrides: Option<Value>,
 }
 
+/// Which implementation runs a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BackendPath {
+    /// The native CPU kernels ([`crate::model::cpu`]) on burn's CPU device (`flex`, without
+    /// autodiff), burn everywhere else.
+    #[default]
+    Auto,
+    /// Always the burn network (any device; the path for wgpu and training).
+    Burn,
+    /// Always the native CPU kernels (results are handed back on the engine's device).
+    Native,
+}
+
 #[derive(Debug, Clone, Default)]
 pub struct EngineConfig {
     pub on_size_change: SizeChangePolicy,
+    pub backend_path: BackendPath,
+}
+
+/// The native path's network, per-size tables, carried state and scratch memory.
+struct NativeRuntime {
+    net: CpuNetwork,
+    resolution: Option<CpuResolution>,
+    workspace: Workspace,
+}
+
+/// Where the carried state currently lives.
+enum Carried {
+    Burn(RecurrentState),
+    Native(CpuState),
+}
+
+/// Scratch-memory figures of the native path (for tests that memory stays flat).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct NativeStats {
+    /// Total capacity of the scratch buffers, in f32 elements.
+    pub workspace_elements: usize,
 }
 
 /// A loaded network with its carried state and the per-size tables it last ran at.
@@ -59,7 +96,11 @@ pub struct Engine {
     device: Device,
     settings: EngineConfig,
     resolution: Option<Resolution>,
-    state: RecurrentState,
+    carried: Carried,
+    /// The carried state as burn tensors, materialised on demand by [`Engine::state`] when it
+    /// lives on the native path.
+    state_view: OnceLock<RecurrentState>,
+    native: Option<Box<NativeRuntime>>,
     /// (batch, height, width) of the carried state.
     state_size: Option<(usize, usize, usize)>,
     steps: u64,
@@ -75,7 +116,9 @@ impl Engine {
             device,
             settings: EngineConfig::default(),
             resolution: None,
-            state: RecurrentState::default(),
+            carried: Carried::Burn(RecurrentState::default()),
+            state_view: OnceLock::new(),
+            native: None,
             state_size: None,
             steps: 0,
         }
@@ -130,14 +173,40 @@ impl Engine {
     /// Forgets the recurrent state: the next step starts from zeros, like the reference's
     /// `reset_states()`.
     pub fn reset(&mut self) {
-        self.state = RecurrentState::default();
+        self.set_carried(Carried::Burn(RecurrentState::default()));
         self.state_size = None;
         self.steps = 0;
     }
 
     /// The carried state (to fork or checkpoint a stream).
     pub fn state(&self) -> &RecurrentState {
-        &self.state
+        match &self.carried {
+            Carried::Burn(state) => state,
+            Carried::Native(state) => self
+                .state_view
+                .get_or_init(|| native_to_burn(state, &self.config, &self.device)),
+        }
+    }
+
+    /// Whether steps run on the native CPU kernels with the current settings and device.
+    pub fn uses_native_path(&self) -> bool {
+        match self.settings.backend_path {
+            BackendPath::Native => true,
+            BackendPath::Burn => false,
+            BackendPath::Auto => self.device == Device::flex() && !self.device.is_autodiff(),
+        }
+    }
+
+    /// Scratch-memory figures of the native path (zero before its first step).
+    pub fn native_stats(&self) -> NativeStats {
+        NativeStats {
+            workspace_elements: self.native.as_ref().map_or(0, |n| n.workspace.capacity()),
+        }
+    }
+
+    fn set_carried(&mut self, carried: Carried) {
+        self.carried = carried;
+        self.state_view = OnceLock::new();
     }
 
     /// Replaces the carried state with one taken earlier from an engine of the same network at
@@ -160,7 +229,7 @@ impl Engine {
             }
         }
         self.state_size = state.states.as_ref().map(|_| size);
-        self.state = state;
+        self.set_carried(Carried::Burn(state));
         Ok(())
     }
 
@@ -191,7 +260,14 @@ impl Engine {
                 }
             }
         }
-        if self.resolution.as_ref().map(|r| (r.height, r.width)) != Some((h, w)) {
+        if self.uses_native_path() {
+            let native = self
+                .native
+                .get_or_insert_with(|| Box::new(NativeRuntime::new(&self.model)));
+            if native.resolution.as_ref().map(|r| (r.height, r.width)) != Some((h, w)) {
+                native.resolution = Some(native.net.resolution(h, w));
+            }
+        } else if self.resolution.as_ref().map(|r| (r.height, r.width)) != Some((h, w)) {
             self.resolution = Some(self.model.resolution(h, w));
         }
         Ok(())
@@ -218,15 +294,81 @@ impl Engine {
     ) -> Result<Tensor<4>, EngineError> {
         let dims = input.dims();
         self.prepare(dims)?;
-        let resolution = self
-            .resolution
-            .as_ref()
-            .ok_or_else(|| EngineError::State("no resolution".into()))?;
-        let (depth, state) = self.model.forward(input, &self.state, resolution, trace);
-        self.state = state;
+        let depth = if self.uses_native_path() {
+            self.step_native(input, dims, trace)?
+        } else {
+            let state = match std::mem::replace(
+                &mut self.carried,
+                Carried::Burn(RecurrentState::default()),
+            ) {
+                Carried::Burn(state) => state,
+                Carried::Native(state) => native_to_burn(&state, &self.config, &self.device),
+            };
+            let resolution = self
+                .resolution
+                .as_ref()
+                .ok_or_else(|| EngineError::State("no resolution".into()))?;
+            let (depth, state) = self.model.forward(input, &state, resolution, trace);
+            self.set_carried(Carried::Burn(state));
+            depth
+        };
         self.state_size = Some((dims[0], dims[2], dims[3]));
         self.steps += 1;
         Ok(depth)
+    }
+
+    fn step_native(
+        &mut self,
+        input: Tensor<4>,
+        dims: [usize; 4],
+        trace: Option<&mut Trace>,
+    ) -> Result<Tensor<4>, EngineError> {
+        let [b, _, h, w] = dims;
+        let values = input
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| EngineError::State(format!("cannot read the input: {e:?}")))?;
+        let native = self
+            .native
+            .as_mut()
+            .ok_or_else(|| EngineError::State("no native runtime".into()))?;
+        let mut state =
+            match std::mem::replace(&mut self.carried, Carried::Burn(RecurrentState::default())) {
+                Carried::Native(state) if state.fits(b, h, w) => state,
+                Carried::Native(_) => CpuState::zeros(&native.net, b, h, w),
+                Carried::Burn(state) => burn_to_native(&state, &native.net, b, h, w)?,
+            };
+        let resolution = native
+            .resolution
+            .as_ref()
+            .ok_or_else(|| EngineError::State("no resolution".into()))?;
+        let mut cpu_trace = trace.as_ref().map(|t| CpuTrace {
+            record_tensors: t.record_tensors,
+            time_stages: t.time_stages,
+            ..CpuTrace::default()
+        });
+        let depth = native.net.forward(
+            &values,
+            dims,
+            &mut state,
+            resolution,
+            &mut native.workspace,
+            cpu_trace.as_mut(),
+        );
+        if let (Some(trace), Some(cpu)) = (trace, cpu_trace) {
+            for (name, (shape, values)) in cpu.tensors {
+                trace.tensors.insert(name, TensorData::new(values, shape));
+            }
+            for (stage, s) in cpu.stage_seconds {
+                *trace.stage_seconds.entry(stage).or_default() += s;
+            }
+        }
+        self.set_carried(Carried::Native(state));
+        Ok(Tensor::from_data(
+            TensorData::new(depth, [b, 1, h, w]),
+            &self.device,
+        ))
     }
 
     /// [`Engine::step`] on host arrays: `[B, Cin, H, W]` in, `[B, 1, H, W]` out.
@@ -238,6 +380,55 @@ impl Engine {
         let depth = self.step(tensor)?;
         tensor_to_array4(depth)
     }
+}
+
+impl NativeRuntime {
+    fn new(model: &Ereformer) -> Self {
+        Self {
+            net: CpuNetwork::new(model),
+            resolution: None,
+            workspace: Workspace::default(),
+        }
+    }
+}
+
+fn native_to_burn(state: &CpuState, config: &EreformerConfig, device: &Device) -> RecurrentState {
+    let grids = crate::model::grid::scale_grids(state.size.0, state.size.1);
+    let states = std::array::from_fn(|i| {
+        let shape = [state.batch, grids[i].tokens(), config.width(i)];
+        Tensor::<3>::from_data(TensorData::new(state.states[i].clone(), shape), device)
+    });
+    RecurrentState {
+        states: Some(states),
+    }
+}
+
+fn burn_to_native(
+    state: &RecurrentState,
+    net: &CpuNetwork,
+    b: usize,
+    h: usize,
+    w: usize,
+) -> Result<CpuState, EngineError> {
+    let mut native = CpuState::zeros(net, b, h, w);
+    if let Some(states) = &state.states {
+        for (i, s) in states.iter().enumerate() {
+            let values = s
+                .to_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .map_err(|e| EngineError::State(format!("cannot read state {i}: {e:?}")))?;
+            if values.len() != native.states[i].len() {
+                return Err(EngineError::State(format!(
+                    "state {i} has {} values, expected {}",
+                    values.len(),
+                    native.states[i].len()
+                )));
+            }
+            native.states[i] = values;
+        }
+    }
+    Ok(native)
 }
 
 /// Copies a tensor back to the host as an ndarray.

@@ -4,6 +4,7 @@
 pub mod attention;
 pub mod casc;
 pub mod config;
+pub mod cpu;
 pub mod ereformer;
 pub mod ffn;
 pub mod flops;

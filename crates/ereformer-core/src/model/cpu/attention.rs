@@ -1,0 +1,221 @@
+//! Shifted-window attention on host buffers (spec §4.2, §9): the per-size window tables
+//! (gather, scatter, −100 mask) and the per-window softmax attention kernel.
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use super::gemm::{gemm_serial, Mat};
+use super::kernels::{layer_norm_row, softmax_row};
+use crate::model::grid::{relative_position_index, Grid};
+
+/// Marks a padded window slot (its input is exactly zero, quirk 3).
+pub const PAD: u32 = u32::MAX;
+
+/// The window partition of one grid with one shift: the same tables as
+/// [`crate::model::grid::WindowLayout`], as plain indices.
+#[derive(Debug, Clone)]
+pub struct CpuWindows {
+    pub grid: Grid,
+    pub window: usize,
+    pub shift: usize,
+    pub windows: usize,
+    /// `[windows·ws²]`: the token of each slot, or [`PAD`].
+    pub partition: Vec<u32>,
+    /// `[N]`: the slot of each token.
+    pub reverse: Vec<u32>,
+    /// `[windows, ws², ws²]` when shifted.
+    pub mask: Option<Vec<f32>>,
+}
+
+impl CpuWindows {
+    pub fn new(grid: Grid, ws: usize, shift: usize) -> Self {
+        let hp = grid.h.div_ceil(ws) * ws;
+        let wp = grid.w.div_ceil(ws) * ws;
+        let (nwr, nwc) = (hp / ws, wp / ws);
+        let m = ws * ws;
+        let slot =
+            |pr: usize, pc: usize| ((pr / ws) * nwc + pc / ws) * m + (pr % ws) * ws + pc % ws;
+        let mut partition = vec![PAD; nwr * nwc * m];
+        for pr in 0..hp {
+            for pc in 0..wp {
+                let (r, c) = ((pr + shift) % hp, (pc + shift) % wp);
+                if r < grid.h && c < grid.w {
+                    partition[slot(pr, pc)] = (r * grid.w + c) as u32;
+                }
+            }
+        }
+        let mut reverse = Vec::with_capacity(grid.tokens());
+        for r in 0..grid.h {
+            for c in 0..grid.w {
+                let (pr, pc) = ((r + hp - shift % hp) % hp, (c + wp - shift % wp) % wp);
+                reverse.push(slot(pr, pc) as u32);
+            }
+        }
+        let mask = (shift > 0).then(|| {
+            let region = |p: usize, len: usize| {
+                if p < len.saturating_sub(ws) {
+                    0
+                } else if p < len.saturating_sub(shift) {
+                    1
+                } else {
+                    2
+                }
+            };
+            let mut values = Vec::with_capacity(nwr * nwc * m * m);
+            for wr in 0..nwr {
+                for wc in 0..nwc {
+                    let label = |a: usize| {
+                        let (pr, pc) = (wr * ws + a / ws, wc * ws + a % ws);
+                        3 * region(pr, hp) + region(pc, wp)
+                    };
+                    for a in 0..m {
+                        for b in 0..m {
+                            values.push(if label(a) == label(b) { 0.0f32 } else { -100.0 });
+                        }
+                    }
+                }
+            }
+            values
+        });
+        Self {
+            grid,
+            window: ws,
+            shift,
+            windows: nwr * nwc,
+            partition,
+            reverse,
+            mask,
+        }
+    }
+
+    /// Window slots per batch element.
+    pub fn slots(&self) -> usize {
+        self.windows * self.window * self.window
+    }
+
+    /// `out[b, slot] = LN(x[b, token(slot)])`, or 0 for a padded slot (the zero padding comes
+    /// after the norm, spec §4.2): LN fused into the window gather.
+    pub fn gather_norm(&self, x: &[f32], batch: usize, c: usize, ln: &LnParams, out: &mut [f32]) {
+        let n = self.grid.tokens();
+        let slots = self.slots();
+        out[..batch * slots * c]
+            .par_chunks_mut(c * 64)
+            .enumerate()
+            .for_each(|(chunk, rows)| {
+                for (i, row) in rows.chunks_mut(c).enumerate() {
+                    let s = chunk * 64 + i;
+                    let (b, slot) = (s / slots, s % slots);
+                    match self.partition[slot] {
+                        PAD => row.fill(0.0),
+                        t => {
+                            let src = (b * n + t as usize) * c;
+                            layer_norm_row(&x[src..src + c], &ln.gamma, &ln.beta, ln.eps, row)
+                        }
+                    }
+                }
+            });
+    }
+
+    /// `x[b, token] += win[b, slot(token)]`: un-partition, un-shift, crop and the residual add.
+    pub fn scatter_add(&self, win: &[f32], batch: usize, c: usize, x: &mut [f32]) {
+        let n = self.grid.tokens();
+        let slots = self.slots();
+        x[..batch * n * c]
+            .par_chunks_mut(c * 64)
+            .enumerate()
+            .for_each(|(chunk, rows)| {
+                for (i, row) in rows.chunks_mut(c).enumerate() {
+                    let t = chunk * 64 + i;
+                    let (b, tok) = (t / n, t % n);
+                    let src = (b * slots + self.reverse[tok] as usize) * c;
+                    super::kernels::add_assign(row, &win[src..src + c]);
+                }
+            });
+    }
+}
+
+/// A layer norm's parameters.
+#[derive(Debug, Clone)]
+pub struct LnParams {
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+    pub eps: f32,
+}
+
+/// The relative position bias of one block expanded to `[heads, ws², ws²]`.
+pub fn expand_bias(table: &[f32], heads: usize, ws: usize) -> Vec<f32> {
+    let m = ws * ws;
+    let index = relative_position_index(ws);
+    let mut out = vec![0.0; heads * m * m];
+    for h in 0..heads {
+        for (ab, &t) in index.iter().enumerate() {
+            out[h * m * m + ab] = table[t as usize * heads + h];
+        }
+    }
+    out
+}
+
+thread_local! {
+    static LOGITS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Softmax attention in every window and head.
+///
+/// `qkv` holds one row of `3C` per window slot (`[q | k | v]`, each `[heads][d]`), `out` gets
+/// one row of `C` per slot (heads concatenated). `bias` is `[heads, m, m]`, `mask`
+/// `[windows, m, m]`.
+#[allow(clippy::too_many_arguments)]
+pub fn window_attention(
+    qkv: &[f32],
+    out: &mut [f32],
+    total_windows: usize,
+    m: usize,
+    c: usize,
+    heads: usize,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+    windows_per_batch: usize,
+) {
+    let d = c / heads;
+    let scale = (d as f32).powf(-0.5);
+    let rs = 3 * c;
+    out[..total_windows * m * c]
+        .par_chunks_mut(m * c)
+        .enumerate()
+        .for_each(|(w, o)| {
+            let base = &qkv[w * m * rs..(w + 1) * m * rs];
+            let mask = mask.map(|mk| {
+                let wi = w % windows_per_batch;
+                &mk[wi * m * m..(wi + 1) * m * m]
+            });
+            LOGITS.with(|cell| {
+                let mut logits = cell.borrow_mut();
+                if logits.len() < m * m {
+                    logits.resize(m * m, 0.0);
+                }
+                let logits = &mut logits[..m * m];
+                for h in 0..heads {
+                    let q = Mat::rm(&base[h * d..], m, d, rs);
+                    let kt = Mat::tr(&base[c + h * d..], d, m, rs);
+                    gemm_serial(q, kt, logits, m, false);
+                    let bh = &bias[h * m * m..(h + 1) * m * m];
+                    match mask {
+                        Some(mk) => {
+                            for ((l, &b), &mv) in logits.iter_mut().zip(bh).zip(mk) {
+                                *l = *l * scale + b + mv;
+                            }
+                        }
+                        None => {
+                            for (l, &b) in logits.iter_mut().zip(bh) {
+                                *l = *l * scale + b;
+                            }
+                        }
+                    }
+                    logits.chunks_mut(m).for_each(softmax_row);
+                    let v = Mat::rm(&base[2 * c + h * d..], m, d, rs);
+                    gemm_serial(Mat::rm(logits, m, m, m), v, &mut o[h * d..], c, false);
+                }
+            });
+        });
+}

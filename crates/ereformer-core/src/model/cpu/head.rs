@@ -1,0 +1,165 @@
+//! The head's image-sized work: 3×3 convolutions as shifted GEMMs over channel-last maps with
+//! a zero border, and the separable 4-tap bicubic resize (spec §5, §10).
+//!
+//! A map of h×w pixels with C channels is stored as `[(h + 3)·(w + 2), C]`: one zero row above,
+//! one zero column each side, two zero rows below. Output pixel `j = y·(w+2) + x` of a 3×3
+//! convolution (x < w; the two extra columns per row are computed and ignored) is then
+//! `Σ_{ky,kx} in[j + ky·(w+2) + kx] · W[ky, kx]`: nine GEMMs on row-shifted views of one
+//! buffer, no im2col copy at all.
+
+use rayon::prelude::*;
+
+use super::gemm::{gemm_serial, Mat};
+use super::kernels::dispatch;
+use super::params::ConvTaps;
+use crate::model::interpolate::bicubic_matrix;
+
+/// A 1-D resampling with at most four taps per output (PyTorch bicubic).
+#[derive(Debug, Clone)]
+pub struct Taps {
+    pub index: Vec<[u32; 4]>,
+    pub weight: Vec<[f32; 4]>,
+}
+
+impl Taps {
+    /// From the same f32 matrix the burn path multiplies by (so both paths use identical
+    /// weights): the non-zero entries of each row.
+    pub fn new(n_in: usize, n_out: usize, align_corners: bool) -> Self {
+        let matrix = bicubic_matrix(n_in, n_out, align_corners);
+        let mut index = Vec::with_capacity(n_out);
+        let mut weight = Vec::with_capacity(n_out);
+        for row in matrix.chunks(n_in.max(1)).take(n_out) {
+            let mut idx = [0u32; 4];
+            let mut w = [0f32; 4];
+            let mut k = 0;
+            for (i, &v) in row.iter().enumerate() {
+                if v != 0.0 {
+                    assert!(k < 4, "bicubic row with more than four taps");
+                    idx[k] = i as u32;
+                    w[k] = v;
+                    k += 1;
+                }
+            }
+            index.push(idx);
+            weight.push(w);
+        }
+        Self { index, weight }
+    }
+}
+
+dispatch! {
+    /// One output row of the column pass: `dst[X] = Σ_k w[X][k] · src[idx[X][k]]` per channel.
+    fn resize_row(src: &[f32], stride: usize, index: &[[u32; 4]], weight: &[[f32; 4]], ch: usize, dst: &mut [f32]) {
+        for ((d, idx), w) in dst.chunks_mut(ch).zip(index).zip(weight) {
+            let s0 = &src[idx[0] as usize * stride..][..ch];
+            let s1 = &src[idx[1] as usize * stride..][..ch];
+            let s2 = &src[idx[2] as usize * stride..][..ch];
+            let s3 = &src[idx[3] as usize * stride..][..ch];
+            for i in 0..ch {
+                d[i] = w[0] * s0[i] + w[1] * s1[i] + w[2] * s2[i] + w[3] * s3[i];
+            }
+        }
+    }
+}
+
+dispatch! {
+    /// `dst = Σ_k w[k] · rows[k]` (the row pass).
+    fn combine_rows(r0: &[f32], r1: &[f32], r2: &[f32], r3: &[f32], w: [f32; 4], dst: &mut [f32]) {
+        for i in 0..dst.len() {
+            dst[i] = w[0] * r0[i] + w[1] * r1[i] + w[2] * r2[i] + w[3] * r3[i];
+        }
+    }
+}
+
+/// Column pass: `inp [h, wp, ch]` (valid columns `0..w_in`) → `out [h, w_out, ch]`.
+pub fn resize_cols(
+    inp: &[f32],
+    h: usize,
+    wp: usize,
+    ch: usize,
+    taps: &Taps,
+    out: &mut [f32],
+    w_out: usize,
+) {
+    out[..h * w_out * ch]
+        .par_chunks_mut(w_out * ch)
+        .enumerate()
+        .for_each(|(r, dst)| {
+            resize_row(
+                &inp[r * wp * ch..(r + 1) * wp * ch],
+                ch,
+                &taps.index,
+                &taps.weight,
+                ch,
+                dst,
+            )
+        });
+}
+
+/// Row pass: `cols [h_in, w, ch]` → the bordered map `pad [(h_out + 3)·wp, ch]` (border zeroed).
+pub fn resize_rows(
+    cols: &[f32],
+    w: usize,
+    ch: usize,
+    taps: &Taps,
+    pad: &mut [f32],
+    h_out: usize,
+    wp: usize,
+) {
+    let row_len = wp * ch;
+    pad[..row_len].fill(0.0);
+    pad[(h_out + 1) * row_len..(h_out + 3) * row_len].fill(0.0);
+    pad[row_len..(h_out + 1) * row_len]
+        .par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(y, prow)| {
+            prow[..ch].fill(0.0);
+            prow[(w + 1) * ch..].fill(0.0);
+            let idx = taps.index[y];
+            let row = |k: usize| &cols[idx[k] as usize * w * ch..][..w * ch];
+            combine_rows(
+                row(0),
+                row(1),
+                row(2),
+                row(3),
+                taps.weight[y],
+                &mut prow[ch..(w + 1) * ch],
+            );
+        });
+}
+
+/// 3×3 convolution (padding 1) of the bordered map `inp` (`h` rows of padded width `wp`) into
+/// `out [h·wp, cout]`, in tiles of `tile_rows` image rows (one task each, so a tile's output
+/// stays in cache for `epilogue`).
+pub fn conv3x3_tiled(
+    inp: &[f32],
+    h: usize,
+    wp: usize,
+    conv: &ConvTaps,
+    out: &mut [f32],
+    tile_rows: usize,
+    epilogue: impl Fn(&mut [f32]) + Sync,
+) {
+    assert_eq!(conv.k, 3, "3×3 convolution");
+    let (cin, cout) = (conv.cin, conv.cout);
+    assert!(inp.len() >= (h + 3) * wp * cin, "bordered input");
+    out[..h * wp * cout]
+        .par_chunks_mut(tile_rows * wp * cout)
+        .enumerate()
+        .for_each(|(ti, tile)| {
+            let rows = tile.len() / cout;
+            let j0 = ti * tile_rows * wp;
+            for t in 0..9 {
+                let (ky, kx) = (t / 3, t % 3);
+                let off = (j0 + ky * wp + kx) * cin;
+                gemm_serial(
+                    Mat::rm(&inp[off..], rows, cin, cin),
+                    Mat::rm(&conv.taps[t * cin * cout..], cin, cout, cout),
+                    tile,
+                    cout,
+                    t > 0,
+                );
+            }
+            epilogue(tile);
+        });
+}

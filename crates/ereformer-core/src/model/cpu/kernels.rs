@@ -1,0 +1,287 @@
+//! Element-wise and row kernels of the native CPU path: layer norm, exact (erf) GELU, softmax,
+//! φ = ELU + 1, sigmoid, and their parallel drivers.
+//!
+//! The bodies are plain loops written so that LLVM vectorises them; each public kernel is
+//! compiled three times (baseline x86-64, AVX2+FMA, AVX-512) and picks one by run-time
+//! feature detection, so binaries still run on CPUs without AVX-512.
+
+use rayon::prelude::*;
+
+/// Compiles `$body` for AVX-512 and AVX2+FMA besides the baseline and dispatches at run time.
+macro_rules! dispatch {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn inner($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+                unsafe fn v4($($arg: $ty),*) { inner($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($arg: $ty),*) { inner($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                {
+                    // SAFETY: the features were detected above.
+                    return unsafe { v4($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the features were detected above.
+                    return unsafe { v3($($arg),*) };
+                }
+            }
+            inner($($arg),*)
+        }
+    };
+}
+pub(crate) use dispatch;
+
+/// Rows per parallel task for element-wise passes (keeps tasks ≥ ~32 K elements).
+fn rows_per_task(cols: usize) -> usize {
+    (32768 / cols.max(1)).max(1)
+}
+
+/// `e^x` in f32 (Cephes' `expf`: range reduction by ln 2 and a degree-6 polynomial; ≤ 2 ulp),
+/// branch-free so that loops over it vectorise.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let y = p * r * r + r + 1.0;
+    let scale = f32::from_bits((((n as i32) + 127) as u32) << 23);
+    y * scale
+}
+
+/// `erf(x)` in f32 (the rational approximation Eigen and XLA use; ~1 ulp on [−4, 4], ±1 beyond).
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let mut p = -2.726_142_3e-10f32;
+    p = p * x2 + 2.770_681_4e-8;
+    p = p * x2 + -2.101_024e-6;
+    p = p * x2 + -5.692_506_4e-5;
+    p = p * x2 + -7.349_906_3e-4;
+    p = p * x2 + -2.954_6e-3;
+    p = p * x2 + -1.609_603_3e-2;
+    p *= x;
+    let mut q = -1.456_607_2e-5f32;
+    q = q * x2 + -2.133_740_6e-4;
+    q = q * x2 + -1.682_827e-3;
+    q = q * x2 + -7.373_329_4e-3;
+    q = q * x2 + -1.426_474e-2;
+    p / q
+}
+
+#[inline(always)]
+pub fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// φ(x) = ELU(x) + 1.
+#[inline(always)]
+pub fn phi(x: f32) -> f32 {
+    if x > 0.0 {
+        x + 1.0
+    } else {
+        exp(x)
+    }
+}
+
+dispatch! {
+    /// `x ← x + b` for one row, then the GELU (fused FFN epilogue).
+    pub fn bias_gelu_row(x: &mut [f32], b: &[f32]) {
+        for (v, &bb) in x.iter_mut().zip(b) {
+            *v = gelu(*v + bb);
+        }
+    }
+}
+
+dispatch! {
+    pub fn add_row(x: &mut [f32], b: &[f32]) {
+        for (v, &bb) in x.iter_mut().zip(b) {
+            *v += bb;
+        }
+    }
+}
+
+dispatch! {
+    /// Layer norm of one row into `out` (biased variance, two passes).
+    pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
+        let n = x.len() as f32;
+        let mean = x.iter().sum::<f32>() / n;
+        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        let inv = 1.0 / (var + eps).sqrt();
+        for (((o, &v), &g), &b) in out.iter_mut().zip(x).zip(gamma).zip(beta) {
+            *o = (v - mean) * inv * g + b;
+        }
+    }
+}
+
+dispatch! {
+    /// Softmax of one row in place.
+    pub fn softmax_row(x: &mut [f32]) {
+        let max = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0.0f32;
+        for v in x.iter_mut() {
+            *v = exp(*v - max);
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in x.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
+dispatch! {
+    /// `x ← φ(x)` over a strided sub-row (the q and k parts of a GRViT qkv row).
+    pub fn phi_inplace(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = phi(*v);
+        }
+    }
+}
+
+dispatch! {
+    /// GRViT gate and state update on one row: `u = σ(g)`, `s ← s(1 − u) + a·u`.
+    pub fn gate_update_row(gate: &[f32], a: &[f32], s: &mut [f32]) {
+        for ((sv, &g), &av) in s.iter_mut().zip(gate).zip(a) {
+            let u = sigmoid(g);
+            *sv = *sv * (1.0 - u) + av * u;
+        }
+    }
+}
+
+dispatch! {
+    pub fn add_assign(x: &mut [f32], y: &[f32]) {
+        for (a, &b) in x.iter_mut().zip(y) {
+            *a += b;
+        }
+    }
+}
+
+/// `y[r][..b.len()] += b` for every row (row stride `rs`; the last row may be short), in
+/// parallel.
+pub fn add_row_parallel(y: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
+    let n = b.len();
+    if rows == 0 {
+        return;
+    }
+    let per = rows_per_task(rs);
+    y[..(rows - 1) * rs + n]
+        .par_chunks_mut(per * rs)
+        .for_each(|chunk| {
+            chunk
+                .chunks_mut(rs)
+                .for_each(|row| add_row(&mut row[..n], b))
+        });
+}
+
+/// `y[r] ← GELU(y[r] + b)` for every row, in parallel.
+pub fn bias_gelu_parallel(y: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
+    let n = b.len();
+    let per = rows_per_task(rs);
+    y[..rows * rs].par_chunks_mut(per * rs).for_each(|chunk| {
+        chunk
+            .chunks_mut(rs)
+            .for_each(|row| bias_gelu_row(&mut row[..n], b))
+    });
+}
+
+/// Layer norm of `rows` rows of width `c` from `x` into `out`, in parallel.
+pub fn layer_norm_parallel(
+    x: &[f32],
+    out: &mut [f32],
+    rows: usize,
+    c: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
+    let per = rows_per_task(c);
+    out[..rows * c]
+        .par_chunks_mut(per * c)
+        .zip(x[..rows * c].par_chunks(per * c))
+        .for_each(|(o, x)| {
+            o.chunks_mut(c)
+                .zip(x.chunks(c))
+                .for_each(|(o, x)| layer_norm_row(x, gamma, beta, eps, o))
+        });
+}
+
+/// `x += y`, in parallel.
+pub fn add_assign_parallel(x: &mut [f32], y: &[f32]) {
+    x.par_chunks_mut(32768)
+        .zip(y.par_chunks(32768))
+        .for_each(|(a, b)| add_assign(a, b));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn erf64(x: f64) -> f64 {
+        // Maclaurin series; exact to ~1e-13 for |x| ≤ 3.
+        let mut term = x;
+        let mut sum = x;
+        for n in 1..200 {
+            term *= -x * x / n as f64;
+            sum += term / (2 * n + 1) as f64;
+        }
+        sum * 2.0 / std::f64::consts::PI.sqrt()
+    }
+
+    #[test]
+    fn exp_is_accurate() {
+        let mut worst = 0.0f64;
+        let mut x = -80.0f32;
+        while x < 80.0 {
+            let rel = ((exp(x) as f64) - (x as f64).exp()).abs() / (x as f64).exp();
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        assert!(worst < 5e-7, "exp relative error {worst}");
+    }
+
+    #[test]
+    fn erf_is_accurate() {
+        let mut worst = 0.0f64;
+        let mut x = -3.0f32;
+        while x <= 3.0 {
+            worst = worst.max((erf(x) as f64 - erf64(x as f64)).abs());
+            x += 0.001;
+        }
+        assert!(worst < 1e-6, "erf error {worst}");
+        assert!((erf(10.0) - 1.0).abs() < 1e-6 && (erf(-10.0) + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn dispatched_kernels_agree_with_scalar() {
+        let x: Vec<f32> = (0..100).map(|i| (i as f32 - 50.0) * 0.1).collect();
+        let mut y = x.clone();
+        bias_gelu_row(&mut y, &vec![0.0; 100]);
+        for (a, b) in x.iter().zip(&y) {
+            assert!((gelu(*a) - b).abs() < 1e-6);
+        }
+        let mut s = x.clone();
+        softmax_row(&mut s);
+        assert!((s.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+}

@@ -1,0 +1,21 @@
+//! A native CPU forward path for the EReFormer network: the same math as the burn network
+//! ([`crate::model::Ereformer::forward`], every quirk included), on plain `f32` buffers with
+//! fused kernels, tuned GEMMs and rayon.
+//!
+//! * [`gemm`]: the matrix multiplies (`matrixmultiply` or `gemm`, both with run-time CPU
+//!   feature detection) and the linear layers.
+//! * [`kernels`]: layer norm, exact GELU, softmax, φ, sigmoid (vectorised, dispatched at run
+//!   time for AVX-512 / AVX2).
+//! * [`attention`]: window tables and the shifted-window attention kernel.
+//! * [`head`]: the head's convolutions (shifted GEMMs) and bicubic resize (4-tap, separable).
+//! * [`params`]: the parameters copied out of a loaded burn network.
+//! * [`network`]: [`CpuNetwork`], [`CpuResolution`], [`CpuState`], [`Workspace`].
+
+pub mod attention;
+pub mod gemm;
+pub mod head;
+pub mod kernels;
+pub mod network;
+pub mod params;
+
+pub use network::{CpuNetwork, CpuResolution, CpuState, CpuTrace, Workspace};

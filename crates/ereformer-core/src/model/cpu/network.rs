@@ -1,0 +1,818 @@
+//! The whole network on host buffers: same math, same quirks and same order of operations as
+//! [`crate::model::Ereformer::forward`], with fused kernels and reused scratch buffers.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use super::attention::{window_attention, CpuWindows, LnParams};
+use super::gemm::{gemm, gemm_serial, Mat};
+use super::head::{conv3x3_tiled, resize_cols, resize_rows, Taps};
+use super::kernels::{
+    add_assign_parallel, add_row_parallel, bias_gelu_parallel, gate_update_row,
+    layer_norm_parallel, layer_norm_row, phi_inplace,
+};
+use super::params::{Block, Ffn, GrvitParams, Params};
+use crate::model::ereformer::{Ereformer, Stage};
+use crate::model::grid::{scale_grids, Grid};
+use crate::model::interpolate::bicubic_matrix;
+
+/// Everything that depends on the input size: window tables per scale and shift, the resized
+/// position embeddings, the head's 4-tap resize tables.
+#[derive(Debug, Clone)]
+pub struct CpuResolution {
+    pub height: usize,
+    pub width: usize,
+    pub grids: [Grid; 4],
+    /// `[unshifted, shifted]` per scale.
+    pub windows: Vec<[CpuWindows; 2]>,
+    /// `P_i` `[N_i, C_i]`.
+    pub pos_embeds: Vec<Vec<f32>>,
+    pub head_rows: Taps,
+    pub head_cols: Taps,
+}
+
+/// The four recurrent states as host buffers `[B, N_i, C_i]`; zeros after a reset (spec §6:
+/// a missing state is zeros).
+#[derive(Debug, Clone, Default)]
+pub struct CpuState {
+    pub batch: usize,
+    pub size: (usize, usize),
+    pub states: [Vec<f32>; 4],
+}
+
+impl CpuState {
+    /// Zero states for `batch` inputs of `height × width`.
+    pub fn zeros(net: &CpuNetwork, batch: usize, height: usize, width: usize) -> Self {
+        let grids = scale_grids(height, width);
+        Self {
+            batch,
+            size: (height, width),
+            states: std::array::from_fn(|i| vec![0.0; batch * grids[i].tokens() * net.widths()[i]]),
+        }
+    }
+
+    pub fn fits(&self, batch: usize, height: usize, width: usize) -> bool {
+        self.batch == batch && self.size == (height, width)
+    }
+}
+
+/// Reused scratch memory of [`CpuNetwork::forward`]; buffers only ever grow, so after the first
+/// step at a size nothing more is allocated.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    x: Vec<f32>,
+    t: Vec<f32>,
+    t2: Vec<f32>,
+    qkv: Vec<f32>,
+    o: Vec<f32>,
+    a: Vec<f32>,
+    hid: Vec<f32>,
+    u: Vec<f32>,
+    kvm: Vec<f32>,
+    feats: [Vec<f32>; 4],
+    outs: [Vec<f32>; 4],
+    pad0: Vec<f32>,
+    conv0: Vec<f32>,
+    cols: Vec<f32>,
+    pad1: Vec<f32>,
+    conv1: Vec<f32>,
+}
+
+impl Workspace {
+    /// Total capacity of every scratch buffer, in f32 elements.
+    pub fn capacity(&self) -> usize {
+        let single = [
+            &self.x,
+            &self.t,
+            &self.t2,
+            &self.qkv,
+            &self.o,
+            &self.a,
+            &self.hid,
+            &self.u,
+            &self.kvm,
+            &self.pad0,
+            &self.conv0,
+            &self.cols,
+            &self.pad1,
+            &self.conv1,
+        ];
+        single.iter().map(|v| v.capacity()).sum::<usize>()
+            + self
+                .feats
+                .iter()
+                .chain(&self.outs)
+                .map(Vec::capacity)
+                .sum::<usize>()
+    }
+}
+
+/// `v[..len]`, growing `v` first if needed (never shrinking; stale contents are kept).
+fn buf(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
+    &mut v[..len]
+}
+
+/// What a native step records: named intermediates (names as in [`crate::model::Trace`]) and
+/// the time spent in each stage.
+#[derive(Debug, Default)]
+pub struct CpuTrace {
+    pub record_tensors: bool,
+    pub time_stages: bool,
+    pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    pub stage_seconds: BTreeMap<Stage, f64>,
+}
+
+struct Rec<'a> {
+    trace: Option<&'a mut CpuTrace>,
+    start: Instant,
+}
+
+impl Rec<'_> {
+    fn on(&self) -> bool {
+        self.trace.as_ref().is_some_and(|t| t.record_tensors)
+    }
+
+    fn put(&mut self, name: &str, shape: Vec<usize>, values: &[f32]) {
+        if let Some(t) = self.trace.as_deref_mut() {
+            if t.record_tensors {
+                t.tensors.insert(name.to_owned(), (shape, values.to_vec()));
+            }
+        }
+    }
+
+    fn end(&mut self, stage: Stage) {
+        if let Some(t) = self.trace.as_deref_mut() {
+            if t.time_stages {
+                let now = Instant::now();
+                *t.stage_seconds.entry(stage).or_default() += (now - self.start).as_secs_f64();
+                self.start = now;
+            }
+        }
+    }
+}
+
+/// The EReFormer network as native CPU kernels, built from a loaded [`Ereformer`].
+#[derive(Debug, Clone)]
+pub struct CpuNetwork {
+    p: Params,
+}
+
+impl CpuNetwork {
+    /// Copies (and re-lays out) every parameter of `model`.
+    pub fn new(model: &Ereformer) -> Self {
+        Self {
+            p: Params::from_model(model),
+        }
+    }
+
+    pub fn widths(&self) -> [usize; 4] {
+        self.p.widths
+    }
+
+    pub fn in_chans(&self) -> usize {
+        self.p.in_chans
+    }
+
+    /// Precomputes what depends on the input size (any H, W ≥ 1).
+    pub fn resolution(&self, height: usize, width: usize) -> CpuResolution {
+        let ws = self.p.window;
+        let grids = scale_grids(height, width);
+        let windows = grids
+            .iter()
+            .map(|&g| [CpuWindows::new(g, ws, 0), CpuWindows::new(g, ws, ws / 2)])
+            .collect();
+        let pos_embeds = self
+            .p
+            .pos_embeds
+            .iter()
+            .zip(grids)
+            .zip(self.p.widths)
+            .map(|(((pos, g), grid), c)| resize_pos_embed(pos, *g, grid, c))
+            .collect();
+        CpuResolution {
+            height,
+            width,
+            grids,
+            windows,
+            pos_embeds,
+            head_rows: Taps::new(grids[0].h, height, true),
+            head_cols: Taps::new(grids[0].w, width, true),
+        }
+    }
+
+    /// One step: `input [B, Cin, H, W]` (NCHW, contiguous) → depth `[B, 1, H, W]`; `state` is
+    /// read and replaced by the new states.
+    pub fn forward(
+        &self,
+        input: &[f32],
+        dims: [usize; 4],
+        state: &mut CpuState,
+        res: &CpuResolution,
+        ws: &mut Workspace,
+        trace: Option<&mut CpuTrace>,
+    ) -> Vec<f32> {
+        let [batch, cin, h, w] = dims;
+        assert_eq!(cin, self.p.in_chans, "input channels");
+        assert_eq!((h, w), (res.height, res.width), "resolution");
+        assert!(state.fits(batch, h, w), "state size");
+        assert_eq!(input.len(), batch * cin * h * w, "input length");
+        let mut rec = Rec {
+            trace,
+            start: Instant::now(),
+        };
+        let c = self.p.widths;
+        let g = res.grids;
+        if rec.on() {
+            for (i, p) in res.pos_embeds.iter().enumerate() {
+                rec.put(
+                    &format!("pos_embed_{i}.resized"),
+                    vec![1, g[i].tokens(), c[i]],
+                    p,
+                );
+            }
+            rec.put("input", dims.to_vec(), input);
+        }
+
+        // Encoder.
+        self.patch_embed(input, dims, g[0], ws);
+        rec.put(
+            "encoder.patch_embed",
+            vec![batch, g[0].tokens(), c[0]],
+            &ws.x[..batch * g[0].tokens() * c[0]],
+        );
+        for i in 0..4 {
+            let n = g[i].tokens();
+            for blk in &self.p.stages[i] {
+                self.swin_block(blk, batch, &res.windows[i][blk.shifted as usize], ws);
+            }
+            let len = batch * n * c[i];
+            rec.put(
+                &format!("encoder.stage{i}.raw"),
+                vec![batch, n, c[i]],
+                &ws.x[..len],
+            );
+            let norm = &self.p.norms[i];
+            let f = buf(&mut ws.feats[i], len);
+            layer_norm_parallel(&ws.x, f, batch * n, c[i], &norm.gamma, &norm.beta, norm.eps);
+            rec.put(&format!("encoder.stage{i}"), vec![batch, n, c[i]], f);
+            if i < 3 {
+                self.merge(i, batch, g[i], ws);
+                let m = g[i + 1].tokens();
+                rec.put(
+                    &format!("encoder.stage{i}.down"),
+                    vec![batch, m, c[i + 1]],
+                    &ws.x[..batch * m * c[i + 1]],
+                );
+            }
+        }
+        rec.end(Stage::Encoder);
+
+        for i in 0..4 {
+            self.grvit(
+                i,
+                batch,
+                g[i].tokens(),
+                &mut state.states[i],
+                &res.pos_embeds[i],
+                ws,
+                &mut rec,
+            );
+        }
+        rec.end(Stage::Grvit);
+
+        // Bottleneck and decoder.
+        let (n3, c3) = (g[3].tokens(), c[3]);
+        let len3 = batch * n3 * c3;
+        buf(&mut ws.x, len3).copy_from_slice(&ws.outs[3][..len3]);
+        for (j, blk) in self.p.resblocks.iter().enumerate() {
+            self.swin_block(blk, batch, &res.windows[3][blk.shifted as usize], ws);
+            rec.put(&format!("resblock_{j}"), vec![batch, n3, c3], &ws.x[..len3]);
+        }
+        add_assign_parallel(&mut ws.x[..len3], &ws.outs[3][..len3]);
+        rec.put("fuse_stage4", vec![batch, n3, c3], &ws.x[..len3]);
+        for (j, blk) in self.p.decoder1.iter().enumerate() {
+            self.swin_block(blk, batch, &res.windows[3][blk.shifted as usize], ws);
+            rec.put(
+                &format!("decoder1_block{j}"),
+                vec![batch, n3, c3],
+                &ws.x[..len3],
+            );
+        }
+        for (k, dec) in self.p.decoders.iter().enumerate() {
+            let scale = 2 - k;
+            let name = k + 2;
+            let (n, cs) = (g[scale].tokens(), c[scale]);
+            let len = batch * n * cs;
+            self.split(k, batch, g[scale + 1], g[scale], ws);
+            rec.put(
+                &format!("PatchSplitting{}", k + 1),
+                vec![batch, n, cs],
+                &ws.u[..len],
+            );
+            buf(&mut ws.x, len).copy_from_slice(&ws.u[..len]);
+            for (j, blk) in dec.queries.iter().enumerate() {
+                self.cross_block(
+                    blk,
+                    batch,
+                    scale,
+                    &res.windows[scale][blk.shifted as usize],
+                    ws,
+                );
+                rec.put(
+                    &format!("decoder{name}_query{j}"),
+                    vec![batch, n, cs],
+                    &ws.x[..len],
+                );
+            }
+            add_assign_parallel(&mut ws.x[..len], &ws.u[..len]);
+            rec.put(
+                &format!("fuse_stage{}", scale + 1),
+                vec![batch, n, cs],
+                &ws.x[..len],
+            );
+            for (j, blk) in dec.blocks.iter().enumerate() {
+                self.swin_block(blk, batch, &res.windows[scale][blk.shifted as usize], ws);
+                rec.put(
+                    &format!("decoder{name}_block{j}"),
+                    vec![batch, n, cs],
+                    &ws.x[..len],
+                );
+            }
+        }
+        rec.end(Stage::Decoder);
+
+        let depth = self.head(batch, res, ws, &mut rec);
+        rec.end(Stage::Head);
+        rec.put("depth", vec![batch, 1, h, w], &depth);
+        depth
+    }
+
+    /// 4×4 stride-4 convolution over the zero-padded input (im2col + GEMM), then its LN → `x`.
+    fn patch_embed(&self, input: &[f32], dims: [usize; 4], g0: Grid, ws: &mut Workspace) {
+        let [batch, cin, h, w] = dims;
+        let k = cin * 16;
+        let rows = batch * g0.tokens();
+        let cols = buf(&mut ws.t, rows * k);
+        cols.par_chunks_mut(k).enumerate().for_each(|(row, out)| {
+            let (b, tok) = (row / g0.tokens(), row % g0.tokens());
+            let (r, c) = (tok / g0.w, tok % g0.w);
+            for ci in 0..cin {
+                for ky in 0..4 {
+                    let y = 4 * r + ky;
+                    for kx in 0..4 {
+                        let x = 4 * c + kx;
+                        out[ci * 16 + ky * 4 + kx] = if y < h && x < w {
+                            input[((b * cin + ci) * h + y) * w + x]
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        });
+        let c0 = self.p.widths[0];
+        let o = buf(&mut ws.o, rows * c0);
+        self.p.embed.forward(cols, rows, k, o);
+        self.p.embed.add_bias(o, rows, c0);
+        let norm = &self.p.embed_norm;
+        let x = buf(&mut ws.x, rows * c0);
+        layer_norm_parallel(o, x, rows, c0, &norm.gamma, &norm.beta, norm.eps);
+    }
+
+    /// `x + W-MSA(LN1(x))`, then `x + FFN(LN2(x))`, on `ws.x` in place.
+    fn swin_block(&self, blk: &Block, batch: usize, win: &CpuWindows, ws: &mut Workspace) {
+        let c = blk.dim;
+        let s = batch * win.slots();
+        let t = buf(&mut ws.t, s * c);
+        win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
+        let qkv = buf(&mut ws.qkv, s * 3 * c);
+        blk.qkv.forward(t, s, c, qkv);
+        blk.qkv.add_bias(qkv, s, 3 * c);
+        self.attend_and_project(blk, batch, win, ws);
+        ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
+    }
+
+    /// CASC: queries `ws.x` (decoder), keys/values the GRViT output at `scale`.
+    fn cross_block(
+        &self,
+        blk: &Block,
+        batch: usize,
+        scale: usize,
+        win: &CpuWindows,
+        ws: &mut Workspace,
+    ) {
+        let c = blk.dim;
+        let s = batch * win.slots();
+        let (kv, norm_kv) = blk.cross.as_ref().expect("CASC block");
+        let t = buf(&mut ws.t, s * c);
+        win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
+        let tk = buf(&mut ws.t2, s * c);
+        win.gather_norm(&ws.outs[scale], batch, c, norm_kv, tk);
+        let qkv = buf(&mut ws.qkv, s * 3 * c);
+        blk.qkv.forward_to(t, s, c, qkv, 3 * c, false);
+        blk.qkv.add_bias(qkv, s, 3 * c);
+        kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, false);
+        kv.add_bias(&mut qkv[c..], s, 3 * c);
+        self.attend_and_project(blk, batch, win, ws);
+        ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
+    }
+
+    /// Window attention on `ws.qkv`, `proj`, un-window and residual-add into `ws.x`.
+    fn attend_and_project(&self, blk: &Block, batch: usize, win: &CpuWindows, ws: &mut Workspace) {
+        let c = blk.dim;
+        let m = win.window * win.window;
+        let s = batch * win.slots();
+        let o = buf(&mut ws.o, s * c);
+        window_attention(
+            &ws.qkv,
+            o,
+            batch * win.windows,
+            m,
+            c,
+            blk.heads,
+            &blk.bias,
+            win.mask.as_deref(),
+            win.windows,
+        );
+        let a = buf(&mut ws.a, s * c);
+        blk.proj.forward(o, s, c, a);
+        blk.proj.add_bias(a, s, c);
+        win.scatter_add(a, batch, c, &mut ws.x);
+    }
+
+    /// Patch merge of `ws.x` on grid `g` (channel-major 2×2 gather fused with its LN, then the
+    /// reduction) → `ws.x` on the coarser grid.
+    fn merge(&self, i: usize, batch: usize, g: Grid, ws: &mut Workspace) {
+        let c = self.p.widths[i];
+        let out = g.coarser();
+        let rows = batch * out.tokens();
+        let merge = &self.p.merges[i];
+        let t = buf(&mut ws.t, rows * 4 * c);
+        let x = &ws.x;
+        t.par_chunks_mut(4 * c).enumerate().for_each(|(row, dst)| {
+            let (b, tok) = (row / out.tokens(), row % out.tokens());
+            let (r, cc) = (tok / out.w, tok % out.w);
+            GATHER.with(|cell| {
+                let mut tmp = cell.borrow_mut();
+                tmp.resize(4 * c, 0.0);
+                for (p, (ki, kj)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate() {
+                    let (sr, sc) = (2 * r + ki, 2 * cc + kj);
+                    if sr < g.h && sc < g.w {
+                        let src = &x[(b * g.tokens() + sr * g.w + sc) * c..][..c];
+                        for (ch, &v) in src.iter().enumerate() {
+                            tmp[ch * 4 + p] = v;
+                        }
+                    } else {
+                        for ch in 0..c {
+                            tmp[ch * 4 + p] = 0.0;
+                        }
+                    }
+                }
+                layer_norm_row(
+                    &tmp,
+                    &merge.norm.gamma,
+                    &merge.norm.beta,
+                    merge.norm.eps,
+                    dst,
+                );
+            });
+        });
+        let x = buf(&mut ws.x, rows * 2 * c);
+        merge.reduction.forward(t, rows, 4 * c, x);
+    }
+
+    /// PatchSplitting `k` of `ws.x` (grid `from`) to grid `to` → `ws.u` (spec §8, quirk 4).
+    fn split(&self, k: usize, batch: usize, from: Grid, to: Grid, ws: &mut Workspace) {
+        let split = &self.p.decoders[k].split;
+        let cin = split.increase.d_in;
+        let cout = split.increase.d_out / 4;
+        let rows_in = batch * from.tokens();
+        let y = buf(&mut ws.hid, rows_in * 4 * cout);
+        split.increase.forward(&ws.x, rows_in, cin, y);
+        let u = buf(&mut ws.u, batch * to.tokens() * cout);
+        let (kept_h, kept_w) = (to.h / 2, to.w / 2);
+        let y = &*y;
+        u.par_chunks_mut(cout).enumerate().for_each(|(row, dst)| {
+            let (b, tok) = (row / to.tokens(), row % to.tokens());
+            let (r, c) = (tok / to.w, tok % to.w);
+            let (rr, cc) = (r / 2, c / 2);
+            GATHER.with(|cell| {
+                let mut tmp = cell.borrow_mut();
+                tmp.resize(cout, 0.0);
+                if rr < kept_h && cc < kept_w && rr < from.h && cc < from.w {
+                    let src = &y[(b * from.tokens() + rr * from.w + cc) * 4 * cout..][..4 * cout];
+                    let p = 2 * (r % 2) + c % 2;
+                    for (ch, t) in tmp.iter_mut().enumerate() {
+                        *t = src[ch * 4 + p];
+                    }
+                } else {
+                    tmp.fill(0.0);
+                }
+                layer_norm_row(
+                    &tmp,
+                    &split.norm.gamma,
+                    &split.norm.beta,
+                    split.norm.eps,
+                    dst,
+                );
+            });
+        });
+    }
+
+    /// GRViT_i (spec §6) on `ws.feats[i]` with state `s` (updated in place) → `ws.outs[i]`.
+    #[allow(clippy::too_many_arguments)]
+    fn grvit(
+        &self,
+        i: usize,
+        batch: usize,
+        n: usize,
+        s: &mut [f32],
+        pos: &[f32],
+        ws: &mut Workspace,
+        rec: &mut Rec,
+    ) {
+        let p: &GrvitParams = &self.p.grvits[i];
+        let (c, heads) = (p.dim, p.heads);
+        let d = c / heads;
+        let rows = batch * n;
+        let f = &ws.feats[i][..rows * c];
+        // xp = x + P.
+        let xp = buf(&mut ws.outs[i], rows * c);
+        xp.par_chunks_mut(c)
+            .zip(f.par_chunks(c))
+            .enumerate()
+            .for_each(|(row, (o, x))| {
+                let pr = &pos[(row % n) * c..][..c];
+                for ((o, &x), &pv) in o.iter_mut().zip(x).zip(pr) {
+                    *o = x + pv;
+                }
+            });
+        let t = buf(&mut ws.t, rows * c);
+        layer_norm_parallel(xp, t, rows, c, &p.norm1.gamma, &p.norm1.beta, p.norm1.eps);
+        let t2 = buf(&mut ws.t2, rows * c);
+        layer_norm_parallel(s, t2, rows, c, &p.norm2.gamma, &p.norm2.beta, p.norm2.eps);
+        let qkv = buf(&mut ws.qkv, rows * 3 * c);
+        p.qkv_input.forward(t, rows, c, qkv);
+        p.qkv_state.forward_to(t2, rows, c, qkv, 3 * c, true);
+        qkv.par_chunks_mut(3 * c * 16).for_each(|chunk| {
+            chunk
+                .chunks_mut(3 * c)
+                .for_each(|row| phi_inplace(&mut row[..2 * c]))
+        });
+        // Associative, un-normalised linear attention: KV_h = φ(k_h)ᵀ v_h, o_h = φ(q_h) KV_h.
+        let qkv = &*qkv;
+        let kvm = buf(&mut ws.kvm, batch * heads * d * d);
+        kvm.par_chunks_mut(d * d).enumerate().for_each(|(bh, out)| {
+            let (b, h) = (bh / heads, bh % heads);
+            let base = &qkv[b * n * 3 * c..];
+            let kt = Mat::tr(&base[c + h * d..], d, n, 3 * c);
+            let v = Mat::rm(&base[2 * c + h * d..], n, d, 3 * c);
+            gemm_serial(kt, v, out, d, false);
+        });
+        let kvm = &*kvm;
+        let o = buf(&mut ws.o, rows * c);
+        const CHUNK: usize = 256;
+        o.par_chunks_mut(CHUNK * c)
+            .enumerate()
+            .for_each(|(ci, oc)| {
+                let r0 = ci * CHUNK;
+                let nr = oc.len() / c;
+                // Rows of one chunk may straddle two batch elements: split at the boundary.
+                let mut r = 0;
+                while r < nr {
+                    let row = r0 + r;
+                    let b = row / n;
+                    let take = ((b + 1) * n - row).min(nr - r);
+                    for h in 0..heads {
+                        let q = Mat::rm(&qkv[row * 3 * c + h * d..], take, d, 3 * c);
+                        let kv = Mat::rm(&kvm[(b * heads + h) * d * d..], d, d, d);
+                        gemm_serial(q, kv, &mut oc[r * c + h * d..], c, false);
+                    }
+                    r += take;
+                }
+            });
+        let a = buf(&mut ws.a, rows * c);
+        p.proj.forward(o, rows, c, a);
+        p.proj.add_bias(a, rows, c);
+        // out = xp + a.
+        let out = &mut ws.outs[i][..rows * c];
+        add_assign_parallel(out, a);
+        // u = σ(gate([x ; s])), s' = s(1 − u) + a·u.
+        let gate = buf(&mut ws.t, rows * c);
+        p.gate.forward_cols(f, rows, c, gate, c, false, 0, c);
+        p.gate.forward_cols(s, rows, c, gate, c, true, c, c);
+        p.gate.add_bias(gate, rows, c);
+        let a = &ws.a[..rows * c];
+        s.par_chunks_mut(c * 64)
+            .zip(gate.par_chunks(c * 64))
+            .zip(a.par_chunks(c * 64))
+            .for_each(|((s, g), a)| gate_update_row(g, a, s));
+        rec.put(&format!("GRViT_{i}.attn"), vec![batch, n, c], a);
+        // MLP on the output, in place.
+        std::mem::swap(&mut ws.x, &mut ws.outs[i]);
+        ffn(&p.norm3, &p.mlp, rows, c, ws);
+        std::mem::swap(&mut ws.x, &mut ws.outs[i]);
+        rec.put(
+            &format!("GRViT_{i}.out"),
+            vec![batch, n, c],
+            &ws.outs[i][..rows * c],
+        );
+        rec.put(&format!("GRViT_{i}.state"), vec![batch, n, c], s);
+    }
+
+    /// LN (eps 1e-6) → conv2d0 (3×3) → bicubic (align corners) to H×W → 3×3 + ReLU → 1×1 →
+    /// sigmoid, per batch element. Maps are kept channel-last with a one-pixel zero border so
+    /// each 3×3 convolution is nine shifted GEMMs over the flattened padded rows.
+    fn head(
+        &self,
+        batch: usize,
+        res: &CpuResolution,
+        ws: &mut Workspace,
+        rec: &mut Rec,
+    ) -> Vec<f32> {
+        let g0 = res.grids[0];
+        let (h0, w0) = (g0.h, g0.w);
+        let (hh, ww) = (res.height, res.width);
+        let c0 = self.p.widths[0];
+        let conv0 = &self.p.conv2d0;
+        let conv1 = &self.p.conv1;
+        let (mid, hidden) = (conv0.cout, conv1.cout);
+        let wp0 = w0 + 2;
+        let wp1 = ww + 2;
+        let mut depth = vec![0.0f32; batch * hh * ww];
+        let recording = rec.on();
+        let mut rec_norm = Vec::new();
+        let mut rec_unflat = Vec::new();
+        let mut rec_conv0 = Vec::new();
+        let mut rec_resized = Vec::new();
+        for b in 0..batch {
+            let y = &ws.x[b * g0.tokens() * c0..(b + 1) * g0.tokens() * c0];
+            let norm = &self.p.head_norm;
+            let pad0 = buf(&mut ws.pad0, (h0 + 3) * wp0 * c0);
+            pad0.fill(0.0);
+            pad0[wp0 * c0..(h0 + 1) * wp0 * c0]
+                .par_chunks_mut(wp0 * c0)
+                .enumerate()
+                .for_each(|(r, prow)| {
+                    for col in 0..w0 {
+                        let src = &y[(r * w0 + col) * c0..][..c0];
+                        layer_norm_row(
+                            src,
+                            &norm.gamma,
+                            &norm.beta,
+                            norm.eps,
+                            &mut prow[(col + 1) * c0..][..c0],
+                        );
+                    }
+                });
+            if recording {
+                for r in 0..h0 {
+                    for col in 0..w0 {
+                        rec_norm.extend_from_slice(&pad0[((r + 1) * wp0 + col + 1) * c0..][..c0]);
+                    }
+                }
+                for ch in 0..c0 {
+                    for r in 0..h0 {
+                        for col in 0..w0 {
+                            rec_unflat.push(pad0[((r + 1) * wp0 + col + 1) * c0 + ch]);
+                        }
+                    }
+                }
+            }
+            let out0 = buf(&mut ws.conv0, h0 * wp0 * mid);
+            conv3x3_tiled(pad0, h0, wp0, conv0, out0, 8, |tile| {
+                add_row_parallel_serial(tile, mid, &conv0.bias)
+            });
+            if recording {
+                for ch in 0..mid {
+                    for r in 0..h0 {
+                        for col in 0..w0 {
+                            rec_conv0.push(out0[(r * wp0 + col) * mid + ch]);
+                        }
+                    }
+                }
+            }
+            // Bicubic: columns (w0 → W) on the h0 rows, then rows (h0 → H) into the padded map.
+            let cols = buf(&mut ws.cols, h0 * ww * mid);
+            resize_cols(out0, h0, wp0, mid, &res.head_cols, cols, ww);
+            let pad1 = buf(&mut ws.pad1, (hh + 3) * wp1 * mid);
+            resize_rows(cols, ww, mid, &res.head_rows, pad1, hh, wp1);
+            if recording {
+                let chans = mid.min(8);
+                for ch in 0..chans {
+                    for r in 0..hh {
+                        for col in 0..ww {
+                            rec_resized.push(pad1[((r + 1) * wp1 + col + 1) * mid + ch]);
+                        }
+                    }
+                }
+            }
+            let out1 = buf(&mut ws.conv1, hh * wp1 * hidden);
+            let (w2, b2) = (&self.p.conv2.0, self.p.conv2.1);
+            let b1 = &conv1.bias;
+            conv3x3_tiled(pad1, hh, wp1, conv1, out1, 8, |tile| {
+                for px in tile.chunks_mut(hidden) {
+                    let mut acc = b2;
+                    for ((&v, &bb), &wv) in px.iter().zip(b1).zip(w2) {
+                        acc += (v + bb).max(0.0) * wv;
+                    }
+                    px[0] = super::kernels::sigmoid(acc);
+                }
+            });
+            let dst = &mut depth[b * hh * ww..(b + 1) * hh * ww];
+            for r in 0..hh {
+                for col in 0..ww {
+                    dst[r * ww + col] = out1[(r * wp1 + col) * hidden];
+                }
+            }
+        }
+        if recording {
+            rec.put("norm", vec![batch, g0.tokens(), c0], &rec_norm);
+            rec.put("unflatten", vec![batch, c0, h0, w0], &rec_unflat);
+            rec.put("conv2d0", vec![batch, mid, h0, w0], &rec_conv0);
+            rec.put(
+                "resized.ch0to7",
+                vec![batch, mid.min(8), hh, ww],
+                &rec_resized,
+            );
+        }
+        depth
+    }
+}
+
+thread_local! {
+    static GATHER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn add_row_parallel_serial(tile: &mut [f32], n: usize, b: &[f32]) {
+    for row in tile.chunks_mut(n) {
+        super::kernels::add_row(row, b);
+    }
+}
+
+/// `x ← x + fc2(GELU(fc1(LN(x))))` on `ws.x`.
+fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
+    let t = buf(&mut ws.t2, rows * c);
+    layer_norm_parallel(&ws.x, t, rows, c, &norm.gamma, &norm.beta, norm.eps);
+    let hd = f.fc1.d_out;
+    let h = buf(&mut ws.hid, rows * hd);
+    f.fc1.forward(t, rows, c, h);
+    if let Some(b1) = &f.fc1.bias {
+        bias_gelu_parallel(h, rows, hd, b1);
+    }
+    let x = &mut ws.x[..rows * c];
+    if let Some(b2) = &f.fc2.bias {
+        add_row_parallel(x, rows, c, b2);
+    }
+    gemm(
+        Mat::rm(h, rows, hd, hd),
+        Mat::rm(&f.fc2.weight, hd, c, c),
+        x,
+        c,
+        true,
+    );
+}
+
+/// `pos [G², C]` viewed as `[C, G, G]`, bicubic (align_corners=False) to the grid, as `[N, C]`
+/// (spec §5), with the same f32 resampling matrices as the burn path.
+fn resize_pos_embed(pos: &[f32], g: usize, grid: Grid, c: usize) -> Vec<f32> {
+    let ry = bicubic_matrix(g, grid.h, false);
+    let rx = bicubic_matrix(g, grid.w, false);
+    // First along x: tmp[gy, X, c] = Σ_gx rx[X, gx] pos[gy·G + gx, c].
+    let mut tmp = vec![0.0f32; g * grid.w * c];
+    for gy in 0..g {
+        for xx in 0..grid.w {
+            let dst = &mut tmp[(gy * grid.w + xx) * c..][..c];
+            for gx in 0..g {
+                let wv = rx[xx * g + gx];
+                if wv != 0.0 {
+                    let src = &pos[(gy * g + gx) * c..][..c];
+                    for (d, &s) in dst.iter_mut().zip(src) {
+                        *d += wv * s;
+                    }
+                }
+            }
+        }
+    }
+    let mut out = vec![0.0f32; grid.tokens() * c];
+    for yy in 0..grid.h {
+        for gy in 0..g {
+            let wv = ry[yy * g + gy];
+            if wv != 0.0 {
+                for xx in 0..grid.w {
+                    let src = &tmp[(gy * grid.w + xx) * c..][..c];
+                    let dst = &mut out[(yy * grid.w + xx) * c..][..c];
+                    for (d, &s) in dst.iter_mut().zip(src) {
+                        *d += wv * s;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
