@@ -7,7 +7,8 @@ use anyhow::Context;
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
-use ereformer_core::engine::{Engine, LoadOptions};
+use ereformer_core::engine::{BackendPath, Engine, EngineConfig, LoadOptions};
+use ereformer_core::model::cpu::gemm::{gemm as native_gemm, set_gemm_backend, GemmBackend, Mat};
 use ereformer_core::model::flops::{count, GrvitForm};
 use ereformer_core::model::{Ereformer, Preset, Stage, Trace};
 use serde::Serialize;
@@ -43,6 +44,25 @@ pub struct BenchArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Which implementation runs the steps (auto: native kernels on the CPU device).
+    #[arg(long, value_enum, default_value_t = PathArg::Auto)]
+    pub path: PathArg,
+    /// GEMM library of the native path.
+    #[arg(long, value_enum, default_value_t = GemmArg::Matrixmultiply)]
+    pub gemm: GemmArg,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PathArg {
+    Auto,
+    Burn,
+    Native,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum GemmArg {
+    Matrixmultiply,
+    Gemm,
 }
 
 #[derive(Debug, Serialize)]
@@ -52,6 +72,10 @@ pub struct BenchReport {
     pub width: usize,
     pub batch: usize,
     pub device: String,
+    /// `burn` or `native`.
+    pub path: String,
+    /// GEMM library of the native path.
+    pub gemm: String,
     pub steps: usize,
     pub median_ms: f64,
     pub p95_ms: f64,
@@ -59,7 +83,8 @@ pub struct BenchReport {
     pub steps_per_s: f64,
     pub gflop_per_step: f64,
     pub gflops: f64,
-    /// A 2048³ f32 matmul through the engine's own backend, in the same run.
+    /// A 2048³ f32 matmul through the engine's own backend (burn's, or the native path's GEMM),
+    /// in the same run.
     pub sgemm_gflops: Option<f64>,
     /// `gflops / sgemm_gflops`.
     pub sgemm_ratio: Option<f64>,
@@ -98,9 +123,32 @@ pub fn sgemm_gflops(device: &Device, n: usize) -> f64 {
     2.0 * (n as f64).powi(3) / best / 1e9
 }
 
+/// GFLOP/s of a 2048³-style f32 matmul through the native path's GEMM (best of four).
+pub fn native_sgemm_gflops(n: usize) -> f64 {
+    let a: Vec<f32> = (0..n * n).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect();
+    let b: Vec<f32> = (0..n * n).map(|i| ((i * 104729) % 1000) as f32 * 1e-3 - 0.5).collect();
+    let mut c = vec![0.0f32; n * n];
+    let mut best = f64::INFINITY;
+    for _ in 0..4 {
+        let start = Instant::now();
+        native_gemm(Mat::rm(&a, n, n, n), Mat::rm(&b, n, n, n), &mut c, n, false);
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    2.0 * (n as f64).powi(3) / best / 1e9
+}
+
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    set_gemm_backend(match args.gemm {
+        GemmArg::Matrixmultiply => GemmBackend::MatrixMultiply,
+        GemmArg::Gemm => GemmBackend::Gemm,
+    });
+    let backend_path = match args.path {
+        PathArg::Auto => BackendPath::Auto,
+        PathArg::Burn => BackendPath::Burn,
+        PathArg::Native => BackendPath::Native,
+    };
     let device = args.device.device()?;
-    let (mut engine, label) = match &args.weights {
+    let (engine, label) = match &args.weights {
         Some(path) => (
             Engine::load(path, &LoadOptions::default(), &device)
                 .with_context(|| format!("loading {}", path.display()))?,
@@ -115,6 +163,11 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             )
         }
     };
+    let mut engine = engine.with_settings(EngineConfig {
+        backend_path,
+        ..EngineConfig::default()
+    });
+    let native = engine.uses_native_path();
     let config = engine.config().clone();
     let weights_mb = engine.model().num_params() as f64 * 4.0 / (1024.0 * 1024.0);
     let shape = [args.batch, config.in_chans, args.height, args.width];
@@ -142,13 +195,21 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let flop =
         count(&config, args.height, args.width, GrvitForm::Associative).total() * args.batch as f64;
     let gflops = flop / 1e9 / (median_ms / 1e3);
-    let sgemm = (!args.no_sgemm).then(|| sgemm_gflops(&device, 2048));
+    let sgemm = (!args.no_sgemm).then(|| {
+        if native {
+            native_sgemm_gflops(2048)
+        } else {
+            sgemm_gflops(&device, 2048)
+        }
+    });
     let report = BenchReport {
         preset: label,
         height: args.height,
         width: args.width,
         batch: args.batch,
         device: args.device.name().to_owned(),
+        path: if native { "native" } else { "burn" }.to_owned(),
+        gemm: format!("{:?}", args.gemm).to_lowercase(),
         steps: args.steps,
         median_ms,
         p95_ms: percentile(&sorted, 0.95),
@@ -172,8 +233,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
 
 fn print_table(r: &BenchReport) {
     println!(
-        "ereformer bench: {} at {}x{} (batch {}) on {}",
-        r.preset, r.height, r.width, r.batch, r.device
+        "ereformer bench: {} at {}x{} (batch {}) on {} ({} path, {} GEMM)",
+        r.preset, r.height, r.width, r.batch, r.device, r.path, r.gemm
     );
     println!("  steps          {}", r.steps);
     println!(
