@@ -125,8 +125,12 @@ pub fn sgemm_gflops(device: &Device, n: usize) -> f64 {
 
 /// GFLOP/s of a 2048³-style f32 matmul through the native path's GEMM (best of four).
 pub fn native_sgemm_gflops(n: usize) -> f64 {
-    let a: Vec<f32> = (0..n * n).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect();
-    let b: Vec<f32> = (0..n * n).map(|i| ((i * 104729) % 1000) as f32 * 1e-3 - 0.5).collect();
+    let a: Vec<f32> = (0..n * n)
+        .map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5)
+        .collect();
+    let b: Vec<f32> = (0..n * n)
+        .map(|i| ((i * 104729) % 1000) as f32 * 1e-3 - 0.5)
+        .collect();
     let mut c = vec![0.0f32; n * n];
     let mut best = f64::INFINITY;
     for _ in 0..4 {

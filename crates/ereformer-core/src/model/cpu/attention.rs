@@ -156,6 +156,122 @@ pub fn expand_bias(table: &[f32], heads: usize, ws: usize) -> Vec<f32> {
     out
 }
 
+/// Largest window (tokens) the specialised kernel handles: ws ≤ 8.
+const MP: usize = 64;
+
+/// Softmax attention of all heads of one window, head width `D` known at compile time, for
+/// windows of `m ≤ 64` tokens: register-blocked loops over a transposed K and a stack logits
+/// tile instead of general GEMM calls (a 49×49×32 product is far too small for packing).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn window_heads<const D: usize>(
+    base: &[f32],
+    o: &mut [f32],
+    m: usize,
+    c: usize,
+    heads: usize,
+    scale: f32,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+) {
+    let rs = 3 * c;
+    let mut kt = [[0.0f32; MP]; D];
+    let mut s = [[0.0f32; MP]; MP];
+    for h in 0..heads {
+        let q0 = h * D;
+        let k0 = c + h * D;
+        let v0 = 2 * c + h * D;
+        for (j, row) in base.chunks(rs).take(m).enumerate() {
+            let kr = &row[k0..k0 + D];
+            for dd in 0..D {
+                kt[dd][j] = kr[dd];
+            }
+        }
+        let bh = &bias[h * m * m..(h + 1) * m * m];
+        // Logits, four query rows at a time.
+        let mut i = 0;
+        while i < m {
+            let mut acc = [[0.0f32; MP]; 4];
+            let rows = [
+                i,
+                (i + 1).min(m - 1),
+                (i + 2).min(m - 1),
+                (i + 3).min(m - 1),
+            ];
+            let qs = rows.map(|r| &base[r * rs + q0..r * rs + q0 + D]);
+            for dd in 0..D {
+                let kr = &kt[dd];
+                for r in 0..4 {
+                    let qv = qs[r][dd];
+                    for j in 0..MP {
+                        acc[r][j] += qv * kr[j];
+                    }
+                }
+            }
+            for r in 0..4.min(m - i) {
+                let row = i + r;
+                let srow = &mut s[row][..m];
+                let brow = &bh[row * m..(row + 1) * m];
+                match mask {
+                    Some(mk) => {
+                        let mrow = &mk[row * m..(row + 1) * m];
+                        for j in 0..m {
+                            srow[j] = acc[r][j] * scale + brow[j] + mrow[j];
+                        }
+                    }
+                    None => {
+                        for j in 0..m {
+                            srow[j] = acc[r][j] * scale + brow[j];
+                        }
+                    }
+                }
+                softmax_inline(srow);
+            }
+            i += 4;
+        }
+        // o = P·V, eight rows at a time.
+        let mut i = 0;
+        while i < m {
+            let n_rows = 8.min(m - i);
+            let mut acc = [[0.0f32; D]; 8];
+            for j in 0..m {
+                let vr = &base[j * rs + v0..j * rs + v0 + D];
+                for r in 0..8 {
+                    let p = s[(i + r).min(m - 1)][j];
+                    for dd in 0..D {
+                        acc[r][dd] += p * vr[dd];
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate().take(n_rows) {
+                o[(i + r) * c + h * D..(i + r) * c + h * D + D].copy_from_slice(a);
+            }
+            i += 8;
+        }
+    }
+}
+
+#[inline(always)]
+fn softmax_inline(x: &mut [f32]) {
+    let max = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let mut sum = 0.0f32;
+    for v in x.iter_mut() {
+        *v = super::kernels::exp(*v - max);
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    for v in x.iter_mut() {
+        *v *= inv;
+    }
+}
+
+super::kernels::dispatch! {
+    #[allow(clippy::too_many_arguments)]
+    fn window_heads_d32(base: &[f32], o: &mut [f32], m: usize, c: usize, heads: usize, scale: f32, bias: &[f32], mask: Option<&[f32]>) {
+        window_heads::<32>(base, o, m, c, heads, scale, bias, mask)
+    }
+}
+
 thread_local! {
     static LOGITS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
 }
@@ -177,6 +293,33 @@ pub fn window_attention(
     mask: Option<&[f32]>,
     windows_per_batch: usize,
 ) {
+    attention_impl(
+        qkv,
+        out,
+        total_windows,
+        m,
+        c,
+        heads,
+        bias,
+        mask,
+        windows_per_batch,
+        true,
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+fn attention_impl(
+    qkv: &[f32],
+    out: &mut [f32],
+    total_windows: usize,
+    m: usize,
+    c: usize,
+    heads: usize,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+    windows_per_batch: usize,
+    specialised: bool,
+) {
     let d = c / heads;
     let scale = (d as f32).powf(-0.5);
     let rs = 3 * c;
@@ -189,6 +332,9 @@ pub fn window_attention(
                 let wi = w % windows_per_batch;
                 &mk[wi * m * m..(wi + 1) * m * m]
             });
+            if specialised && d == 32 && m <= MP {
+                return window_heads_d32(base, o, m, c, heads, scale, bias, mask);
+            }
             LOGITS.with(|cell| {
                 let mut logits = cell.borrow_mut();
                 if logits.len() < m * m {
@@ -218,4 +364,37 @@ pub fn window_attention(
                 }
             });
         });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specialised_kernel_matches_gemm_path() {
+        let (windows, m, c, heads) = (3, 49, 64, 2);
+        let qkv: Vec<f32> = (0..windows * m * 3 * c)
+            .map(|i| (((i * 7919) % 1000) as f32 * 1e-3 - 0.5) * 2.0)
+            .collect();
+        let bias: Vec<f32> = (0..heads * m * m)
+            .map(|i| ((i % 13) as f32 - 6.0) * 0.1)
+            .collect();
+        let mask: Vec<f32> = (0..windows * m * m)
+            .map(|i| if (i / 7) % 5 == 0 { -100.0 } else { 0.0 })
+            .collect();
+        for mk in [None, Some(&mask[..])] {
+            let mut a = vec![0.0; windows * m * c];
+            let mut b = vec![0.0; windows * m * c];
+            attention_impl(&qkv, &mut a, windows, m, c, heads, &bias, mk, windows, true);
+            attention_impl(
+                &qkv, &mut b, windows, m, c, heads, &bias, mk, windows, false,
+            );
+            let diff = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max);
+            assert!(diff < 1e-5, "specialised vs gemm: {diff}");
+        }
+    }
 }

@@ -3,17 +3,20 @@
 //! Every product of the network is `C = A·B (+ C)` on row-major f32 buffers with arbitrary
 //! strides. Two libraries are wired in and selectable at run time ([`set_gemm_backend`]) so
 //! they can be compared on the network's real shapes (`benches/cpu_kernels.rs`): bluss'
-//! `matrixmultiply` (with its `threading` feature: its own 2-level thread tree for large
-//! products, single-threaded below ~16 K elements, so calls from inside rayon tasks stay
-//! serial) and sarah-quinones' `gemm` (rayon-parallel). Both pick AVX-512 / AVX2+FMA kernels
-//! by run-time detection, so the binary runs on any x86-64.
+//! `matrixmultiply` (serial; parallelised here by rayon over row or column blocks, or by its
+//! own thread tree when built with the `matmul-threading` feature) and sarah-quinones' `gemm`
+//! (rayon-parallel). Both pick AVX-512 / AVX2+FMA kernels by run-time detection, so the binary
+//! runs on any x86-64.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
 /// Which library runs the large products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GemmBackend {
+    /// `matrixmultiply`, threaded by rayon over row blocks (each block one serial call).
     MatrixMultiply,
+    /// `matrixmultiply` with its own thread tree.
+    MatrixMultiplyThreaded,
     Gemm,
 }
 
@@ -26,7 +29,8 @@ pub fn set_gemm_backend(backend: GemmBackend) {
 
 pub fn gemm_backend() -> GemmBackend {
     match BACKEND.load(Ordering::Relaxed) {
-        1 => GemmBackend::Gemm,
+        1 => GemmBackend::MatrixMultiplyThreaded,
+        2 => GemmBackend::Gemm,
         _ => GemmBackend::MatrixMultiply,
     }
 }
@@ -109,9 +113,80 @@ pub fn gemm_with(
     }
     a.check();
     b.check();
+    // Narrow products (n ≤ 64: the head's 3×3 taps with 32 outputs, GRViT's d×d heads) run
+    // faster in `gemm`'s kernels than in matrixmultiply's (measured 0.75 ms against 2.3 ms on
+    // 2704×96×32); its serial mode is used inside parallel loops.
+    let backend = if backend == GemmBackend::MatrixMultiply && n <= 64 && k >= 16 {
+        GemmBackend::Gemm
+    } else {
+        backend
+    };
+    if backend == GemmBackend::MatrixMultiply && threads && m * n * k >= 1 << 20 {
+        a.check();
+        b.check();
+        use rayon::prelude::*;
+        let tasks = (rayon::current_num_threads() * 2).max(1);
+        if m >= tasks * 64 {
+            // Row blocks (multiples of 32 rows), one serial product each.
+            let per = m.div_ceil(tasks).div_ceil(32) * 32;
+            let limit = (m - 1) * rsc + n;
+            c[..limit]
+                .par_chunks_mut(per * rsc)
+                .enumerate()
+                .for_each(|(i, cc)| {
+                    let r0 = i * per;
+                    let sub = Mat {
+                        data: &a.data[r0 * a.rs..],
+                        rows: per.min(m - r0),
+                        ..a
+                    };
+                    gemm_with(
+                        GemmBackend::MatrixMultiply,
+                        sub,
+                        b,
+                        cc,
+                        rsc,
+                        accumulate,
+                        false,
+                    );
+                });
+            return;
+        }
+        if n >= 128 {
+            // Few rows, many outputs (the coarse scales): column blocks of B and C.
+            let per = n.div_ceil(tasks).div_ceil(32) * 32;
+            let blocks = n.div_ceil(per);
+            let cptr = SendPtr(c.as_mut_ptr());
+            (0..blocks).into_par_iter().for_each(|i| {
+                let c0 = i * per;
+                let cols = per.min(n - c0);
+                // SAFETY: the blocks write disjoint columns of C, all inside `c` (checked
+                // above), and the views of A and B were checked too.
+                unsafe {
+                    matrixmultiply::sgemm(
+                        m,
+                        k,
+                        cols,
+                        1.0,
+                        a.data.as_ptr(),
+                        a.rs as isize,
+                        a.cs as isize,
+                        b.data.as_ptr().add(c0 * b.cs),
+                        b.rs as isize,
+                        b.cs as isize,
+                        if accumulate { 1.0 } else { 0.0 },
+                        cptr.get().add(c0),
+                        rsc as isize,
+                        1,
+                    )
+                }
+            });
+            return;
+        }
+    }
     match backend {
         // SAFETY: every view was bounds-checked above.
-        GemmBackend::MatrixMultiply => unsafe {
+        GemmBackend::MatrixMultiply | GemmBackend::MatrixMultiplyThreaded => unsafe {
             matrixmultiply::sgemm(
                 m,
                 k,
@@ -160,17 +235,184 @@ pub fn gemm_with(
     }
 }
 
+/// A right-hand operand `[k, n]` pre-packed at load time into column panels `[n/NB][k][NB]`
+/// (NB = 64 or 32), for [`packed_gemm`]: the activations are then read in place (broadcast
+/// from their rows) and nothing is packed per call.
+#[derive(Debug, Clone)]
+pub struct PackedB {
+    panels: Vec<f32>,
+    k: usize,
+    n: usize,
+    nb: usize,
+}
+
+impl PackedB {
+    /// `None` when `n` is not a multiple of 32 (the tiny test model's widths).
+    pub fn new(w: &[f32], k: usize, n: usize) -> Option<Self> {
+        let nb = if n % 64 == 0 {
+            64
+        } else if n % 32 == 0 {
+            32
+        } else {
+            return None;
+        };
+        let mut panels = Vec::with_capacity(k * n);
+        for p in 0..n / nb {
+            for kk in 0..k {
+                panels.extend_from_slice(&w[kk * n + p * nb..kk * n + (p + 1) * nb]);
+            }
+        }
+        Some(Self { panels, k, n, nb })
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn micro<const NB: usize, const R: usize>(
+    a: &[f32],
+    lda: usize,
+    bp: &[f32],
+    k: usize,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    let mut acc = [[0.0f32; NB]; R];
+    let rows: [&[f32]; R] = std::array::from_fn(|r| &a[r * lda..r * lda + k]);
+    for (kk, b) in bp.chunks_exact(NB).take(k).enumerate() {
+        let b: &[f32; NB] = b.try_into().expect("panel row");
+        for r in 0..R {
+            let av = rows[r][kk];
+            for j in 0..NB {
+                acc[r][j] += av * b[j];
+            }
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        let row = &mut c[r * ldc..r * ldc + NB];
+        if accumulate {
+            for j in 0..NB {
+                row[j] += a[j];
+            }
+        } else {
+            row.copy_from_slice(a);
+        }
+    }
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn packed_block<const NB: usize, const R: usize>(
+    a: &[f32],
+    lda: usize,
+    rows: usize,
+    pb: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    let k = pb.k;
+    for p in 0..pb.n / NB {
+        let bp = &pb.panels[p * k * NB..(p + 1) * k * NB];
+        let mut r0 = 0;
+        while r0 + R <= rows {
+            micro::<NB, R>(
+                &a[r0 * lda..],
+                lda,
+                bp,
+                k,
+                &mut c[r0 * ldc + p * NB..],
+                ldc,
+                accumulate,
+            );
+            r0 += R;
+        }
+        while r0 < rows {
+            micro::<NB, 1>(
+                &a[r0 * lda..],
+                lda,
+                bp,
+                k,
+                &mut c[r0 * ldc + p * NB..],
+                ldc,
+                accumulate,
+            );
+            r0 += 1;
+        }
+    }
+}
+
+super::kernels::dispatch! {
+    /// `C[rows, n] (+)= A[rows, k] · B` for row-major A (row stride `lda`) and packed B.
+    fn packed_rows(a: &[f32], lda: usize, rows: usize, pb: &PackedB, c: &mut [f32], ldc: usize, accumulate: bool) {
+        if pb.nb == 64 {
+            packed_block::<64, 6>(a, lda, rows, pb, c, ldc, accumulate)
+        } else {
+            packed_block::<32, 12>(a, lda, rows, pb, c, ldc, accumulate)
+        }
+    }
+}
+
+/// `C (+)= A·B` with pre-packed B, parallel over row blocks.
+pub fn packed_gemm(
+    a: &[f32],
+    lda: usize,
+    m: usize,
+    pb: &PackedB,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
+    if m == 0 {
+        return;
+    }
+    assert!((m - 1) * lda + pb.k <= a.len(), "A view out of bounds");
+    assert!((m - 1) * ldc + pb.n <= c.len(), "C view out of bounds");
+    use rayon::prelude::*;
+    const ROWS: usize = 96;
+    let limit = (m - 1) * ldc + pb.n;
+    c[..limit]
+        .par_chunks_mut(ROWS * ldc)
+        .enumerate()
+        .for_each(|(i, cc)| {
+            let r0 = i * ROWS;
+            let rows = ROWS.min(m - r0);
+            packed_rows(&a[r0 * lda..], lda, rows, pb, cc, ldc, accumulate);
+        });
+}
+
+/// Whether linear layers use [`PackedB`] products (process-wide; for benchmarks). Off by
+/// default: the auto-vectorised microkernel measured 2.5× slower than matrixmultiply on the
+/// network's shapes (it needs a hand-written AVX-512 kernel to pay off).
+static PACKED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+pub fn set_packed_linear(on: bool) {
+    PACKED.store(on, Ordering::Relaxed);
+}
+
 /// A linear layer `y = x·Wᵀ + b`, the weight kept as burn stores it: `[in, out]` row-major,
-/// which is exactly the right-hand operand.
+/// which is exactly the right-hand operand (and, where the width allows, pre-packed too).
 #[derive(Debug, Clone)]
 pub struct Linear {
     pub weight: Vec<f32>,
     pub bias: Option<Vec<f32>>,
     pub d_in: usize,
     pub d_out: usize,
+    pub packed: Option<PackedB>,
 }
 
 impl Linear {
+    pub fn new(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Self {
+        let packed = PackedB::new(&weight, d_in, d_out);
+        Self {
+            weight,
+            bias,
+            d_in,
+            d_out,
+            packed,
+        }
+    }
+
     /// `y[rows, d_out] = x[rows, d_in]·W (+ b)`; `x` has row stride `rsx`.
     pub fn forward(&self, x: &[f32], rows: usize, rsx: usize, y: &mut [f32]) {
         self.forward_to(x, rows, rsx, y, self.d_out, false);
@@ -217,6 +459,55 @@ impl Linear {
     pub fn add_bias(&self, y: &mut [f32], rows: usize, rsy: usize) {
         if let Some(bias) = &self.bias {
             super::kernels::add_row_parallel(y, rows, rsy, bias);
+        }
+    }
+}
+
+/// A raw pointer that may cross threads (disjoint writes only).
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+// SAFETY: used only for writes to disjoint parts of one buffer, joined before it is read.
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn packed_product_matches_matrixmultiply() {
+        for (m, k, n) in [(100, 96, 288), (13, 40, 96), (7, 384, 64), (1, 5, 32)] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8)
+                .collect();
+            let b: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 7) % 23) as f32 * 0.05 - 0.5)
+                .collect();
+            let mut want = vec![1.0; m * n];
+            gemm_with(
+                GemmBackend::MatrixMultiplyThreaded,
+                Mat::rm(&a, m, k, k),
+                Mat::rm(&b, k, n, n),
+                &mut want,
+                n,
+                true,
+                false,
+            );
+            let pb = PackedB::new(&b, k, n).expect("packable");
+            let mut got = vec![1.0; m * n];
+            packed_gemm(&a, k, m, &pb, &mut got, n, true);
+            let diff = want
+                .iter()
+                .zip(&got)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max);
+            assert!(diff < 1e-3, "{m}x{k}x{n}: {diff}");
         }
     }
 }

@@ -7,7 +7,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use super::attention::{window_attention, CpuWindows, LnParams};
-use super::gemm::{gemm, gemm_serial, Mat};
+use super::gemm::{gemm_serial, Mat};
 use super::head::{conv3x3_tiled, resize_cols, resize_rows, Taps};
 use super::kernels::{
     add_assign_parallel, add_row_parallel, bias_gelu_parallel, gate_update_row,
@@ -350,6 +350,65 @@ impl CpuNetwork {
         rec.end(Stage::Head);
         rec.put("depth", vec![batch, 1, h, w], &depth);
         depth
+    }
+
+    /// Kernel benchmarks: runs one part of the network at `res` on a deterministic input
+    /// (`part`: `"merge0"`, `"split2"`, `"grvit0"`, `"block0"` (the first encoder block),
+    /// `"head"`).
+    #[doc(hidden)]
+    pub fn bench_part(&self, part: &str, res: &CpuResolution, ws: &mut Workspace) {
+        let g = res.grids;
+        let c = self.p.widths;
+        let fill = |v: &mut Vec<f32>, len: usize| {
+            let b = buf(v, len);
+            for (i, x) in b.iter_mut().enumerate() {
+                *x = ((i * 7919) % 1000) as f32 * 1e-3 - 0.5;
+            }
+        };
+        let (name, idx) = part.split_at(part.len() - 1);
+        let i: usize = idx.parse().unwrap_or(0);
+        match name {
+            "merge" => {
+                fill(&mut ws.x, g[i].tokens() * c[i]);
+                self.merge(i, 1, g[i], ws);
+            }
+            "split" => {
+                let scale = 2 - i;
+                fill(&mut ws.x, g[scale + 1].tokens() * c[scale + 1]);
+                self.split(i, 1, g[scale + 1], g[scale], ws);
+            }
+            "grvit" => {
+                fill(&mut ws.feats[i], g[i].tokens() * c[i]);
+                let mut s = vec![0.1; g[i].tokens() * c[i]];
+                let mut rec = Rec {
+                    trace: None,
+                    start: Instant::now(),
+                };
+                self.grvit(
+                    i,
+                    1,
+                    g[i].tokens(),
+                    &mut s,
+                    &res.pos_embeds[i],
+                    ws,
+                    &mut rec,
+                );
+            }
+            "block" => {
+                fill(&mut ws.x, g[0].tokens() * c[0]);
+                let blk = &self.p.stages[0][i];
+                self.swin_block(blk, 1, &res.windows[0][blk.shifted as usize], ws);
+            }
+            "hea" => {
+                fill(&mut ws.x, g[0].tokens() * c[0]);
+                let mut rec = Rec {
+                    trace: None,
+                    start: Instant::now(),
+                };
+                self.head(1, res, ws, &mut rec);
+            }
+            other => panic!("unknown part {other}"),
+        }
     }
 
     /// 4×4 stride-4 convolution over the zero-padded input (im2col + GEMM), then its LN → `x`.
@@ -769,13 +828,7 @@ fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
     if let Some(b2) = &f.fc2.bias {
         add_row_parallel(x, rows, c, b2);
     }
-    gemm(
-        Mat::rm(h, rows, hd, hd),
-        Mat::rm(&f.fc2.weight, hd, c, c),
-        x,
-        c,
-        true,
-    );
+    f.fc2.forward_to(h, rows, hd, x, c, true);
 }
 
 /// `pos [G², C]` viewed as `[C, G, G]`, bicubic (align_corners=False) to the grid, as `[N, C]`

@@ -36,12 +36,7 @@ pub fn layer_norm(ln: &LayerNorm, eps: f32) -> LnParams {
 
 pub fn linear(l: &BurnLinear) -> Linear {
     let [d_in, d_out] = l.weight.val().dims();
-    Linear {
-        weight: param(&l.weight),
-        bias: l.bias.as_ref().map(param),
-        d_in,
-        d_out,
-    }
+    Linear::new(param(&l.weight), l.bias.as_ref().map(param), d_in, d_out)
 }
 
 /// A 3×3 (or k×k) convolution as one `[cin, cout]` matrix per tap, taps row-major.
@@ -221,12 +216,7 @@ impl Params {
                 wt[i * c0 + o] = w[o * k + i];
             }
         }
-        let embed = Linear {
-            weight: wt,
-            bias: pe.bias.as_ref().map(param),
-            d_in: k,
-            d_out: c0,
-        };
+        let embed = Linear::new(wt, pe.bias.as_ref().map(param), k, c0);
         let stages: Vec<Vec<Block>> = enc
             .stages
             .iter()
