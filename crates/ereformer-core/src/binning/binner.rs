@@ -97,7 +97,16 @@ impl Binner<std::vec::IntoIter<BatchResult>> {
     }
 }
 
-impl<I: Iterator<Item = BatchResult>> Binner<I> {
+impl Binner<std::iter::Empty<BatchResult>> {
+    /// A binner without a source, fed by [`Binner::push_events`] and closed by [`Binner::finish`]
+    /// (live streams, bindings). It cuts the same bins as the iterator over the same events,
+    /// however they are split into pushes.
+    pub fn push_mode(cfg: BinningConfig) -> Result<Self, BinningError> {
+        Binner::new(std::iter::empty(), cfg)
+    }
+}
+
+impl<I> Binner<I> {
     /// Checks the configuration (durations and counts > 0, stamps strictly increasing).
     pub fn new(src: I, cfg: BinningConfig) -> Result<Self, BinningError> {
         let mut stamps = Vec::new();
@@ -390,6 +399,38 @@ impl<I: Iterator<Item = BatchResult>> Binner<I> {
         }
     }
 
+    /// Offers `events` (in arrival order) and appends the bins they complete to `out`. The bin
+    /// still open stays open until later events or [`Binner::finish`] close it.
+    pub fn push_events(&mut self, events: &[Event], out: &mut Vec<Bin>) {
+        if self.finished {
+            return;
+        }
+        for &ev in events {
+            loop {
+                match self.offer(ev) {
+                    Step::Consumed => break,
+                    Step::ConsumedEmit(b) => {
+                        out.push(b);
+                        break;
+                    }
+                    Step::Emit(b) => out.push(b),
+                }
+            }
+        }
+    }
+
+    /// End of a pushed stream: appends the last bins (those the iterator gives at the end of
+    /// its source) to `out`. Later pushes are ignored.
+    pub fn finish(&mut self, out: &mut Vec<Bin>) {
+        if self.finished {
+            return;
+        }
+        while let Some(b) = self.finish_step() {
+            out.push(b);
+        }
+        self.finished = true;
+    }
+
     /// End of stream: the open bin (duration: with its nominal end; count: if not empty), and
     /// in stamps mode the remaining (empty) stamp windows.
     fn finish_step(&mut self) -> Option<Bin> {
@@ -575,6 +616,31 @@ mod tests {
         assert_eq!(bins[3].unbinned_after_last_stamp, 0);
         let cfg = BinningConfig::new(BinningMode::Stamps(vec![10, 10]), (2, 2));
         assert!(Binner::from_events(vec![], cfg).is_err());
+    }
+
+    #[test]
+    fn push_mode_cuts_the_iterator_bins_whatever_the_split() {
+        let events: Vec<Event> = [0, 10, 160, 170, 5_000_000, 5_000_010, 20, 30, 2_000_000, 3]
+            .iter()
+            .map(|&t| ev(t))
+            .collect();
+        for mode in [
+            BinningMode::Duration { us: 50 },
+            BinningMode::Count { n: 3 },
+            BinningMode::Stamps(vec![15, 165, 200]),
+        ] {
+            let want = run(events.clone(), mode.clone());
+            for split in 0..=events.len() {
+                let cfg = BinningConfig::new(mode.clone(), (2, 2));
+                let mut b = Binner::push_mode(cfg).unwrap();
+                let mut got = Vec::new();
+                b.push_events(&events[..split], &mut got);
+                b.push_events(&[], &mut got);
+                b.push_events(&events[split..], &mut got);
+                b.finish(&mut got);
+                assert_eq!(got, want, "{mode:?} split at {split}");
+            }
+        }
     }
 
     #[test]
