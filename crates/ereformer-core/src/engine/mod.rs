@@ -140,6 +140,11 @@ impl Engine {
         &self.state
     }
 
+    /// `(batch, height, width)` of the carried state; `None` before the first step after a reset.
+    pub fn state_size(&self) -> Option<(usize, usize, usize)> {
+        self.state_size
+    }
+
     /// Replaces the carried state with one taken earlier from an engine of the same network at
     /// `(batch, height, width)`.
     pub fn set_state(
