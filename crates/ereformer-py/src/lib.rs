@@ -688,7 +688,7 @@ type FrameTuple<'py> = (u64, i64, i64, i64, bool, usize, Bound<'py, PyArray4<f32
 #[pymethods]
 impl NativeStream {
     #[new]
-    #[pyo3(signature = (engine, sensor_size, bin_us=Some(50_000), bin_events=None, stamps_us=None,
+    #[pyo3(signature = (engine, sensor_size, bin_us=50_000, bin_events=None, stamps_us=None,
         representation="frame", crop=None, resize=None, swap_colors=false, normalize_voxel=true,
         histogram_clip=None, histogram_normalize=false, tau_us=50_000.0, start_us=None, end_us=None,
         reset_gap_us=1_000_000, backward_reset_us=1_000_000))]
@@ -697,7 +697,7 @@ impl NativeStream {
         py: Python<'_>,
         engine: Py<NativeEngine>,
         sensor_size: (u32, u32),
-        bin_us: Option<i64>,
+        bin_us: i64,
         bin_events: Option<usize>,
         stamps_us: Option<Vec<i64>>,
         representation: &str,
@@ -728,7 +728,7 @@ impl NativeStream {
             let mode = match (stamps_us, bin_events) {
                 (Some(s), _) => BinningMode::Stamps(s),
                 (None, Some(n)) => BinningMode::Count { n },
-                (None, None) => BinningMode::Duration { us: bin_us.unwrap_or(50_000) },
+                (None, None) => BinningMode::Duration { us: bin_us },
             };
             let mut cfg = BinningConfig::new(mode, sensor_size);
             cfg.start_us = start_us;

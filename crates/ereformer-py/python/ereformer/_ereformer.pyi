@@ -1,10 +1,23 @@
 """Native half of :mod:`ereformer` (Rust, pyo3). Not a public API: use the ``ereformer``
 package, which wraps these."""
 
-from typing import List, Optional, Tuple
+from typing import List, Optional, Tuple, final
 
 import numpy as np
 import numpy.typing as npt
+
+__all__ = [
+    "__version__",
+    "NativeEngine",
+    "NativeState",
+    "NativeEventReader",
+    "NativeStream",
+    "file_info",
+    "build_tensor",
+    "evaluate",
+    "to_metres",
+    "infer",
+]
 
 __version__: str
 
@@ -14,11 +27,13 @@ _Events = Tuple[
 ]
 _Frame = Tuple[int, int, int, int, bool, int, _F32]
 
+@final
 class NativeState:
     @property
     def size(self) -> Optional[Tuple[int, int, int]]: ...
     def arrays(self) -> Optional[List[_F32]]: ...
 
+@final
 class NativeEngine:
     @staticmethod
     def load(
@@ -38,6 +53,7 @@ class NativeEngine:
     def set_state(self, state: NativeState) -> None: ...
     def state_from_arrays(self, arrays: List[_F32], size: Tuple[int, int, int]) -> NativeState: ...
 
+@final
 class NativeEventReader:
     def __new__(
         cls,
@@ -54,12 +70,13 @@ class NativeEventReader:
     def next_chunk(self) -> Optional[_Events]: ...
     def close(self) -> None: ...
 
+@final
 class NativeStream:
     def __new__(
         cls,
         engine: NativeEngine,
         sensor_size: Tuple[int, int],
-        bin_us: Optional[int] = 50000,
+        bin_us: int = 50000,
         bin_events: Optional[int] = None,
         stamps_us: Optional[List[int]] = None,
         representation: str = "frame",

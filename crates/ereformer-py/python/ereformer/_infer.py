@@ -8,7 +8,7 @@ from typing import Any, Callable, Dict, Optional, Tuple, Union
 
 from . import _ereformer
 from ._model import Model
-from ._stream import Crop, _crop
+from ._stream import Crop, _crop, _size
 
 __all__ = ["infer"]
 
@@ -77,7 +77,7 @@ def infer(
         representation=representation,
         swap_colors=swap_colors,
         crop=_crop(crop),
-        resize=tuple(resize) if resize is not None else None,
+        resize=_size(resize),
         clip_distance=clip_distance,
         reg_factor=reg_factor,
         start_us=start_us,

@@ -152,6 +152,7 @@ class Model:
             raise TypeError(f"x must be a numpy array, got {type(x).__name__}")
         if x.dtype != np.float32:
             raise TypeError(f"x must be float32, got dtype {x.dtype} (use x.astype(np.float32))")
+        out: npt.NDArray[np.float32]
         if x.ndim == 3:
             out = self._native.step(x[np.newaxis])[0]
         elif x.ndim == 4:
@@ -188,7 +189,8 @@ class Model:
         for i, a in enumerate(arrs):
             if a.ndim != 3:
                 raise ValueError(f"state array {i} must be [B, N, C], got shape {a.shape}")
-        return State(self._native.state_from_arrays(arrs, tuple(size)))
+        b, h, w = size
+        return State(self._native.state_from_arrays(arrs, (int(b), int(h), int(w))))
 
     def __repr__(self) -> str:
         return f"Model({self.path!r}, device={self.device!r}, config={self.config})"

@@ -33,6 +33,14 @@ def _crop(crop: Optional[Crop]) -> Optional[Tuple[int, int, int, int]]:
     return (r0, c0, r1 - r0, c1 - c0)
 
 
+def _size(size: Optional[Tuple[int, int]]) -> Optional[Tuple[int, int]]:
+    """``(height, width)`` as ints, or ``None``."""
+    if size is None:
+        return None
+    h, w = size
+    return (int(h), int(w))
+
+
 @dataclass(frozen=True)
 class DepthFrame:
     """One time bin's depth. Unpacks as ``(end_us, depth)``:
@@ -112,7 +120,7 @@ class Stream:
             stamps_us=[int(s) for s in stamps_us] if stamps_us is not None else None,
             representation=representation,
             crop=_crop(crop),
-            resize=tuple(resize) if resize is not None else None,
+            resize=_size(resize),
             swap_colors=swap_colors,
             normalize_voxel=normalize_voxel,
             histogram_clip=histogram_clip,

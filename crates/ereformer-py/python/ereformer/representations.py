@@ -15,7 +15,7 @@ import numpy.typing as npt
 
 from . import _ereformer
 from ._events import EventsLike, as_event_arrays
-from ._stream import Crop, _crop
+from ._stream import Crop, _crop, _size
 
 __all__ = ["frame", "histogram", "voxel_grid", "time_surface", "build"]
 
@@ -47,7 +47,7 @@ def build(
         (w, h),
         t_ref_us=t_ref_us,
         crop=_crop(crop),
-        resize=tuple(resize) if resize is not None else None,
+        resize=_size(resize),
         swap_colors=swap_colors,
         normalize_voxel=normalize_voxel,
         histogram_clip=histogram_clip,
