@@ -19,6 +19,7 @@ if [ ! -x "$venv/bin/python" ]; then
     "$python" -m venv "$venv"
 fi
 py="$venv/bin/python"
+export PATH="$venv/bin:$PATH"  # the build backend runs the venv's `maturin`
 "$py" -m pip install -q "maturin>=1.7,<2" "numpy>=1.21" pytest mypy
 
 t1=$(date +%s)

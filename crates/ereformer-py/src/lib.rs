@@ -12,7 +12,9 @@ use std::sync::{Mutex, MutexGuard};
 
 use burn::tensor::{Device, Tensor, TensorData};
 use ndarray::{Array1, Array3, Axis};
-use numpy::{IntoPyArray, PyArray1, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray3, PyReadonlyArray4};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray3, PyReadonlyArray4,
+};
 use pyo3::exceptions::{PyFileNotFoundError, PyIsADirectoryError, PyOSError, PyPermissionError};
 use pyo3::prelude::*;
 use pyo3::sync::PyOnceLock;
@@ -38,29 +40,46 @@ use ereformer_core::weights::WeightsError;
 /// from the builtin ones, e.g. `EngineError(EreformerError, ValueError)`).
 fn error_class<'py>(py: Python<'py>, name: &str) -> PyResult<Bound<'py, PyType>> {
     static MODULE: PyOnceLock<Py<PyModule>> = PyOnceLock::new();
-    let module = MODULE.get_or_try_init(py, || {
-        py.import("ereformer._errors").map(|m| m.unbind())
-    })?;
+    let module =
+        MODULE.get_or_try_init(py, || py.import("ereformer._errors").map(|m| m.unbind()))?;
     Ok(module.bind(py).getattr(name)?.cast_into::<PyType>()?)
 }
 
 /// The core's errors, carried out of `detach` (where no Python object may be touched) and
 /// turned into exceptions once the GIL is held again.
 enum CoreError {
-    Io { path: PathBuf, source: std::io::Error },
-    Class { class: &'static str, message: String, kind: Option<&'static str>, offset: Option<u64> },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    Class {
+        class: &'static str,
+        message: String,
+        kind: Option<&'static str>,
+        offset: Option<u64>,
+    },
     Panic(String),
 }
 
 impl CoreError {
     fn class(class: &'static str, e: impl std::fmt::Display) -> Self {
-        CoreError::Class { class, message: e.to_string(), kind: None, offset: None }
+        CoreError::Class {
+            class,
+            message: e.to_string(),
+            kind: None,
+            offset: None,
+        }
     }
 
     fn into_py(self, py: Python<'_>) -> PyErr {
         match self {
             CoreError::Io { path, source } => io_error(&path, &source),
-            CoreError::Class { class, message, kind, offset } => {
+            CoreError::Class {
+                class,
+                message,
+                kind,
+                offset,
+            } => {
                 let cls = match error_class(py, class) {
                     Ok(c) => c,
                     Err(e) => return e,
@@ -181,7 +200,8 @@ type CoreResult<T> = Result<T, CoreError>;
 /// Runs `f` without the GIL, turning a panic into `InternalError` (nothing unwinds into Python).
 fn compute<T: Send>(py: Python<'_>, f: impl FnOnce() -> CoreResult<T> + Send) -> PyResult<T> {
     let out = py.detach(move || {
-        catch_unwind(AssertUnwindSafe(f)).unwrap_or_else(|p| Err(CoreError::Panic(panic_message(p))))
+        catch_unwind(AssertUnwindSafe(f))
+            .unwrap_or_else(|p| Err(CoreError::Panic(panic_message(p))))
     });
     out.map_err(|e| e.into_py(py))
 }
@@ -194,16 +214,26 @@ fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
 }
 
 fn value_error(class: &'static str, message: impl Into<String>) -> CoreError {
-    CoreError::Class { class, message: message.into(), kind: None, offset: None }
+    CoreError::Class {
+        class,
+        message: message.into(),
+        kind: None,
+        offset: None,
+    }
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-fn parse_json(py: Python<'_>, text: Option<&str>, what: &str) -> PyResult<Option<serde_json::Value>> {
+fn parse_json(
+    py: Python<'_>,
+    text: Option<&str>,
+    what: &str,
+) -> PyResult<Option<serde_json::Value>> {
     text.map(|t| {
-        serde_json::from_str(t).map_err(|e| value_error("EreformerError", format!("{what}: {e}")).into_py(py))
+        serde_json::from_str(t)
+            .map_err(|e| value_error("EreformerError", format!("{what}: {e}")).into_py(py))
     })
     .transpose()
 }
@@ -239,11 +269,21 @@ fn events_from_arrays(
     if x.len() != n || y.len() != n || p.len() != n {
         return Err(value_error(
             "EventsError",
-            format!("event arrays differ in length: t {n}, x {}, y {}, p {}", x.len(), y.len(), p.len()),
+            format!(
+                "event arrays differ in length: t {n}, x {}, y {}, p {}",
+                x.len(),
+                y.len(),
+                p.len()
+            ),
         ));
     }
     Ok((0..n)
-        .map(|i| Event { t: t[i], x: x[i], y: y[i], p: (p[i] != 0) as u8 })
+        .map(|i| Event {
+            t: t[i],
+            x: x[i],
+            y: y[i],
+            p: (p[i] != 0) as u8,
+        })
         .collect())
 }
 
@@ -262,7 +302,12 @@ fn tensor_options(
     tau_us: f64,
 ) -> TensorOptions {
     TensorOptions {
-        crop: crop.map(|(row0, col0, height, width)| Crop { row0, col0, height, width }),
+        crop: crop.map(|(row0, col0, height, width)| Crop {
+            row0,
+            col0,
+            height,
+            width,
+        }),
         resize,
         swap_colors,
         normalize_voxel,
@@ -348,12 +393,18 @@ impl NativeEngine {
 
     #[getter]
     fn steps_since_reset(&self, py: Python<'_>) -> PyResult<u64> {
-        self.engine().map(|e| e.steps_since_reset()).map_err(|e| e.into_py(py))
+        self.engine()
+            .map(|e| e.steps_since_reset())
+            .map_err(|e| e.into_py(py))
     }
 
     /// `[B, C, H, W]` float32 → normalised log depth `[B, 1, H, W]`; the input is read in
     /// place (no copy on the Python side) with the GIL released.
-    fn step<'py>(&self, py: Python<'py>, x: PyReadonlyArray4<'py, f32>) -> PyResult<Bound<'py, PyArray4<f32>>> {
+    fn step<'py>(
+        &self,
+        py: Python<'py>,
+        x: PyReadonlyArray4<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray4<f32>>> {
         let view = x.as_array();
         let out = compute(py, || Ok(self.engine()?.step_array(view)?))?;
         Ok(out.into_pyarray(py))
@@ -370,7 +421,10 @@ impl NativeEngine {
         let engine = self.engine().map_err(|e| e.into_py(py))?;
         let state = engine.state().clone();
         let size = state.states.as_ref().and(engine.state_size());
-        Ok(NativeState { state: Box::new(state), size })
+        Ok(NativeState {
+            state: Box::new(state),
+            size,
+        })
     }
 
     fn set_state(&self, py: Python<'_>, state: &NativeState) -> PyResult<()> {
@@ -394,7 +448,11 @@ impl NativeEngine {
         size: (usize, usize, usize),
     ) -> PyResult<NativeState> {
         if arrays.len() != 4 {
-            return Err(value_error("EngineError", format!("a state has 4 arrays, got {}", arrays.len())).into_py(py));
+            return Err(value_error(
+                "EngineError",
+                format!("a state has 4 arrays, got {}", arrays.len()),
+            )
+            .into_py(py));
         }
         let tensors: Vec<Tensor<3>> = arrays
             .iter()
@@ -409,9 +467,14 @@ impl NativeEngine {
             Ok(s) => s,
             Err(_) => unreachable!("four arrays checked above"),
         };
-        let state = RecurrentState { states: Some(states) };
+        let state = RecurrentState {
+            states: Some(states),
+        };
         // Check it against the network now rather than at the next step.
-        let probe = NativeState { state: Box::new(state), size: Some(size) };
+        let probe = NativeState {
+            state: Box::new(state),
+            size: Some(size),
+        };
         let current = self.get_state(py)?;
         self.set_state(py, &probe)?;
         self.set_state(py, &current)?;
@@ -435,11 +498,9 @@ impl NativeState {
         let mut out = Vec::with_capacity(4);
         for s in states {
             let [b, n, c] = s.dims();
-            let values = s
-                .clone()
-                .into_data()
-                .try_to_vec::<f32>()
-                .map_err(|e| value_error("InternalError", format!("cannot read the state: {e:?}")).into_py(py))?;
+            let values = s.clone().into_data().try_to_vec::<f32>().map_err(|e| {
+                value_error("InternalError", format!("cannot read the state: {e:?}")).into_py(py)
+            })?;
             let a = Array3::from_shape_vec((b, n, c), values)
                 .map_err(|e| value_error("InternalError", e.to_string()).into_py(py))?;
             out.push(a.into_pyarray(py));
@@ -465,9 +526,22 @@ struct NativeEventReader {
 impl NativeEventReader {
     #[new]
     #[pyo3(signature = (path, topic=None, chunk_events=1_000_000, lenient=false))]
-    fn new(py: Python<'_>, path: PathBuf, topic: Option<String>, chunk_events: usize, lenient: bool) -> PyResult<Self> {
-        let reader = compute(py, move || Ok(EventReader::open(&path, ReaderOptions { topic, lenient })?))?;
-        Ok(Self { reader: Some(Box::new(reader)), chunk_events: chunk_events.max(1), pending: Vec::new(), done: false })
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        topic: Option<String>,
+        chunk_events: usize,
+        lenient: bool,
+    ) -> PyResult<Self> {
+        let reader = compute(py, move || {
+            Ok(EventReader::open(&path, ReaderOptions { topic, lenient })?)
+        })?;
+        Ok(Self {
+            reader: Some(Box::new(reader)),
+            chunk_events: chunk_events.max(1),
+            pending: Vec::new(),
+            done: false,
+        })
     }
 
     #[getter]
@@ -477,7 +551,9 @@ impl NativeEventReader {
 
     /// `(width, height)` declared by the messages, or `None`.
     fn sensor_size(&mut self, py: Python<'_>) -> PyResult<Option<(u32, u32)>> {
-        let Some(r) = self.reader.as_mut() else { return Ok(None) };
+        let Some(r) = self.reader.as_mut() else {
+            return Ok(None);
+        };
         compute(py, move || Ok(r.sensor_size()?))
     }
 
@@ -490,10 +566,13 @@ impl NativeEventReader {
 
     /// Messages read and events dropped outside the declared sensor.
     fn stats(&self) -> (u64, u64) {
-        self.reader.as_ref().map(|r| {
-            let s = r.stats();
-            (s.messages, s.dropped)
-        }).unwrap_or((0, 0))
+        self.reader
+            .as_ref()
+            .map(|r| {
+                let s = r.stats();
+                (s.messages, s.dropped)
+            })
+            .unwrap_or((0, 0))
     }
 
     /// The next chunk, or `None` at the end.
@@ -512,7 +591,9 @@ impl NativeEventReader {
         if self.done {
             return Ok(None);
         }
-        let Some(reader) = self.reader.as_mut() else { return Ok(None) };
+        let Some(reader) = self.reader.as_mut() else {
+            return Ok(None);
+        };
         let chunk = self.chunk_events;
         let pending = &mut self.pending;
         let done = &mut self.done;
@@ -541,7 +622,12 @@ impl NativeEventReader {
         let x: Array1<u16> = events.iter().map(|e| e.x).collect();
         let y: Array1<u16> = events.iter().map(|e| e.y).collect();
         let p: Array1<u8> = events.iter().map(|e| e.p).collect();
-        Ok(Some((t.into_pyarray(py), x.into_pyarray(py), y.into_pyarray(py), p.into_pyarray(py))))
+        Ok(Some((
+            t.into_pyarray(py),
+            x.into_pyarray(py),
+            y.into_pyarray(py),
+            p.into_pyarray(py),
+        )))
     }
 
     fn close(&mut self) {
@@ -555,13 +641,19 @@ impl NativeEventReader {
 /// (the JSON then holds what was read before it). An I/O error raises.
 #[pyfunction]
 #[pyo3(signature = (path, topic=None, lenient=false))]
-fn file_info(py: Python<'_>, path: PathBuf, topic: Option<String>, lenient: bool) -> PyResult<(String, Option<String>)> {
+fn file_info(
+    py: Python<'_>,
+    path: PathBuf,
+    topic: Option<String>,
+    lenient: bool,
+) -> PyResult<(String, Option<String>)> {
     compute(py, move || {
         let outcome = core_file_info(&path, &InfoOptions { topic, lenient });
         if let Some(EventsError::Io { file, source }) = outcome.error {
             return Err(CoreError::Io { path: file, source });
         }
-        let json = serde_json::to_string(&outcome.info).map_err(|e| value_error("InternalError", e.to_string()))?;
+        let json = serde_json::to_string(&outcome.info)
+            .map_err(|e| value_error("InternalError", e.to_string()))?;
         Ok((json, outcome.error.map(|e| e.kind().to_string())))
     })
 }
@@ -594,11 +686,25 @@ fn build_tensor<'py>(
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
     let repr = parse_representation(representation).map_err(|e| e.into_py(py))?;
     let events = events_from_arrays(&t, &x, &y, &p).map_err(|e| e.into_py(py))?;
-    let opts = tensor_options(crop, resize, swap_colors, normalize_voxel, histogram_clip, histogram_normalize, tau_us);
+    let opts = tensor_options(
+        crop,
+        resize,
+        swap_colors,
+        normalize_voxel,
+        histogram_clip,
+        histogram_normalize,
+        tau_us,
+    );
     let out = compute(py, move || {
         let mut builder = TensorBuilder::new(repr, sensor_size, opts)?;
         let t_ref = t_ref_us.unwrap_or_else(|| events.last().map(|e| e.t).unwrap_or(0));
-        let bin = Bin { t_ref_us: t_ref, end_us: t_ref, events, reset: true, ..Bin::default() };
+        let bin = Bin {
+            t_ref_us: t_ref,
+            end_us: t_ref,
+            events,
+            reset: true,
+            ..Bin::default()
+        };
         Ok(builder.build(&bin))
     })?;
     Ok(out.into_pyarray(py))
@@ -632,14 +738,22 @@ fn evaluate(
         reg_factor,
         units,
         crop_ymax,
-        empty_mask: if skip_empty { EmptyMask::Skip } else { EmptyMask::Nan },
+        empty_mask: if skip_empty {
+            EmptyMask::Skip
+        } else {
+            EmptyMask::Nan
+        },
     };
     let (pred, target) = (pred.as_array(), target.as_array());
     compute(py, move || {
         if pred.dim().0 != target.dim().0 {
             return Err(value_error(
                 "EvalError",
-                format!("{} predictions but {} targets", pred.dim().0, target.dim().0),
+                format!(
+                    "{} predictions but {} targets",
+                    pred.dim().0,
+                    target.dim().0
+                ),
             ));
         }
         let mut ev = Evaluator::new(config);
@@ -659,7 +773,11 @@ fn to_metres<'py>(
     clip_distance: f32,
     reg_factor: f32,
 ) -> PyResult<Bound<'py, PyArray4<f32>>> {
-    let norm = DepthNormalization { clip_distance, reg_factor, ..DepthNormalization::default() };
+    let norm = DepthNormalization {
+        clip_distance,
+        reg_factor,
+        ..DepthNormalization::default()
+    };
     let view = depth.as_array();
     let out = compute(py, move || Ok(view.mapv(|y| norm.to_metres(y))))?;
     Ok(out.into_pyarray(py))
@@ -736,12 +854,27 @@ impl NativeStream {
             cfg.reset_gap_us = reset_gap_us;
             cfg.backward_reset_us = backward_reset_us;
             let binner = Binner::push_mode(cfg)?;
-            let opts = tensor_options(crop, resize, swap_colors, normalize_voxel, histogram_clip, histogram_normalize, tau_us);
+            let opts = tensor_options(
+                crop,
+                resize,
+                swap_colors,
+                normalize_voxel,
+                histogram_clip,
+                histogram_normalize,
+                tau_us,
+            );
             let builder = TensorBuilder::new(repr, sensor_size, opts)?;
-            Ok(StreamState { binner, builder, finished: false })
+            Ok(StreamState {
+                binner,
+                builder,
+                finished: false,
+            })
         };
         let state = build().map_err(|e| e.into_py(py))?;
-        Ok(Self { engine, state: Box::new(Mutex::new(state)) })
+        Ok(Self {
+            engine,
+            state: Box::new(Mutex::new(state)),
+        })
     }
 
     /// `[C, H, W]` of the network input.
@@ -773,12 +906,19 @@ impl NativeStream {
 }
 
 impl NativeStream {
-    fn run<'py>(&self, py: Python<'py>, events: Option<Vec<Event>>) -> PyResult<Vec<FrameTuple<'py>>> {
+    fn run<'py>(
+        &self,
+        py: Python<'py>,
+        events: Option<Vec<Event>>,
+    ) -> PyResult<Vec<FrameTuple<'py>>> {
         let engine = self.engine.get();
         let frames = compute(py, || {
             let mut st = lock(&self.state);
             if st.finished {
-                return Err(value_error("BinningError", "the stream was flushed; make a new Stream"));
+                return Err(value_error(
+                    "BinningError",
+                    "the stream was flushed; make a new Stream",
+                ));
             }
             let mut bins = Vec::new();
             match &events {
@@ -797,7 +937,15 @@ impl NativeStream {
                 }
                 let tensor = st.builder.build(&bin);
                 let depth = engine.step_array(tensor.view().insert_axis(Axis(0)))?;
-                out.push((bin.index, bin.start_us, bin.end_us, bin.t_ref_us, bin.reset, bin.events.len(), depth));
+                out.push((
+                    bin.index,
+                    bin.start_us,
+                    bin.end_us,
+                    bin.t_ref_us,
+                    bin.reset,
+                    bin.events.len(),
+                    depth,
+                ));
             }
             Ok(out)
         })?;
@@ -852,8 +1000,17 @@ fn infer(
         Some("npy") => OutputFormat::Npy,
         Some("png16") => OutputFormat::Png16,
         Some("preview") => OutputFormat::Preview,
-        Some(other) => return Err(bad(format!("unknown format {other:?}; expected mcap, npy, png16 or preview"))),
-        None if output.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap")) => OutputFormat::Mcap,
+        Some(other) => {
+            return Err(bad(format!(
+                "unknown format {other:?}; expected mcap, npy, png16 or preview"
+            )))
+        }
+        None if output
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("mcap")) =>
+        {
+            OutputFormat::Mcap
+        }
         None => OutputFormat::Npy,
     };
     let units = match units {
@@ -861,7 +1018,11 @@ fn infer(
         Some("metres" | "meters") => Some(DepthUnits::Metres),
         Some("mm" | "millimetres") => Some(DepthUnits::Millimetres),
         Some("normalized" | "normalised") => Some(DepthUnits::Normalized),
-        Some(other) => return Err(bad(format!("unknown units {other:?}; expected metres, mm or normalized"))),
+        Some(other) => {
+            return Err(bad(format!(
+                "unknown units {other:?}; expected metres, mm or normalized"
+            )))
+        }
     };
     if bin_events == Some(0) {
         return Err(bad("bin_events must be at least 1".into()));
@@ -884,12 +1045,21 @@ fn infer(
     config.reset_gap_us = Some(reset_gap_us);
     config.representation = representation;
     config.tensor = TensorOptions {
-        crop: crop.map(|(row0, col0, height, width)| Crop { row0, col0, height, width }),
+        crop: crop.map(|(row0, col0, height, width)| Crop {
+            row0,
+            col0,
+            height,
+            width,
+        }),
         resize,
         swap_colors,
         ..TensorOptions::default()
     };
-    config.normalization = DepthNormalization { clip_distance, reg_factor, ..DepthNormalization::default() };
+    config.normalization = DepthNormalization {
+        clip_distance,
+        reg_factor,
+        ..DepthNormalization::default()
+    };
     config.max_bins = max_bins;
 
     let cancel = AtomicBool::new(false);

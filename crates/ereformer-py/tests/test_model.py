@@ -128,3 +128,15 @@ def test_steps_release_the_gil(golden, tiny_model_path):
 
 def test_version():
     assert isinstance(ereformer.__version__, str) and ereformer.__version__.count(".") >= 2
+
+
+def test_load_with_config_and_overrides(tmp_path):
+    path = need(GOLDEN / "tiny.safetensors")
+    cfg = ereformer.Model.load(path).config
+    model = ereformer.Model.load(path, config={"model": cfg})
+    assert model.config == cfg
+    f = tmp_path / "config.json"
+    f.write_text(__import__("json").dumps(cfg))
+    assert ereformer.Model.load(path, config=f).config == cfg
+    with pytest.raises(ereformer.WeightsError):
+        ereformer.Model.load(path, overrides={"embed_dim": 8})

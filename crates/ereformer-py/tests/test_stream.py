@@ -141,3 +141,18 @@ def test_infer_progress_exception_cancels_and_finishes(tmp_path, tiny_model_path
     with pytest.raises(ereformer.EngineError):
         ereformer.infer(path, tmp_path / "q", weights=tiny_model_path, representation="histogram")
     assert ereformer.FormatError is ereformer.OutputError
+
+
+def test_progress_callback_cannot_step_the_busy_model(tmp_path, tiny_model_path):
+    path = need(FIXTURES / "davis346_dvs_cdr.mcap")
+    model = ereformer.Model.load(tiny_model_path)
+
+    def step_it(p):
+        model.step(np.zeros((3, 16, 16), np.float32))
+
+    with pytest.raises(ereformer.EngineError, match="infer"):
+        ereformer.infer(path, tmp_path / "o", weights=model, format="npy", resize=(64, 96),
+                        progress=step_it)
+    # Usable again afterwards (its state is the job's, at 64x96).
+    model.reset()
+    assert model.step(np.zeros((3, 16, 16), np.float32)).shape == (1, 16, 16)
