@@ -20,7 +20,7 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 py="$venv/bin/python"
 export PATH="$venv/bin:$PATH"  # the build backend runs the venv's `maturin`
-"$py" -m pip install -q "maturin>=1.7,<2" "numpy>=1.21" pytest mypy
+"$py" -m pip install -q "maturin>=1.7,<2" "numpy>=1.21" pytest mypy mcap mcap-ros2-support
 
 t1=$(date +%s)
 # No build isolation: the build uses the venv's maturin instead of fetching one per build.

@@ -156,3 +156,22 @@ def test_progress_callback_cannot_step_the_busy_model(tmp_path, tiny_model_path)
     # Usable again afterwards (its state is the job's, at 64x96).
     model.reset()
     assert model.step(np.zeros((3, 16, 16), np.float32)).shape == (1, 16, 16)
+
+
+def test_infer_mcap_output_reads_back_with_the_mcap_package(tmp_path, tiny_model_path):
+    mcap_reader = pytest.importorskip("mcap.reader")
+    ros2 = pytest.importorskip("mcap_ros2.decoder")
+    path = need(FIXTURES / "davis346_dvs_cdr.mcap")
+    model = ereformer.Model.load(tiny_model_path)
+    common = dict(weights=model, resize=(64, 96), max_bins=3)
+    ereformer.infer(path, tmp_path / "npy", format="npy", units="metres", **common)
+    summary = ereformer.infer(path, tmp_path / "depth.mcap", **common)
+    assert summary["bins"] == 3 and summary["topic"] == "/dvs/events"
+    with open(tmp_path / "depth.mcap", "rb") as f:
+        reader = mcap_reader.make_reader(f, decoder_factories=[ros2.DecoderFactory()])
+        msgs = [m for m in reader.iter_decoded_messages() if m[1].topic == "/dvs/depth"]
+    assert len(msgs) == 3
+    for k, (_, _, _, img) in enumerate(msgs):
+        assert img.encoding == "32FC1" and (img.height, img.width) == (64, 96)
+        got = np.frombuffer(bytes(img.data), dtype="<f4").reshape(64, 96)
+        np.testing.assert_array_equal(got, np.load(tmp_path / "npy" / f"{k:010d}.npy"))
