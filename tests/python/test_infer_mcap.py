@@ -1,8 +1,8 @@
 """`ereformer infer` output, decoded by the reference tooling (Python `mcap` + `mcap-ros2-support`),
 equals the engine's own output written as `.npy` for the same bins.
 
-Runs the `ereformer` binary through `cargo run` (honouring CARGO_TARGET_DIR) on the bundled
-DAVIS346 recording with untrained tiny weights, once to MCAP and once to an npy folder.
+Runs the `ereformer` binary that `cargo test` built (CARGO_TARGET_DIR honoured; else `cargo run`)
+on the bundled DAVIS346 recording with untrained tiny weights, once to MCAP and once to npy.
 """
 
 import os
@@ -18,9 +18,18 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 RECORDING = REPO / "examples" / "recordings" / "davis346_dvs_ros1.mcap"
 
 
+def _built(kind, name):
+    """A binary cargo already built (`cargo test` builds bins and examples), else None."""
+    target = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
+    path = target / "debug" / kind / name if kind else target / "debug" / name
+    return path if path.exists() else None
+
+
 def ereformer(*args):
+    binary = _built(None, "ereformer")
+    command = [str(binary)] if binary else ["cargo", "run", "--quiet", "-p", "ereformer-cli", "--"]
     subprocess.run(
-        ["cargo", "run", "--quiet", "-p", "ereformer-cli", "--", *map(str, args)],
+        [*command, *map(str, args)],
         cwd=REPO,
         env=os.environ.copy(),
         check=True,

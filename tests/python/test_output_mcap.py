@@ -24,11 +24,20 @@ T0 = 1_700_000_000_250_000_000
 PERIOD = 248_000_000
 
 
+def _built(kind, name):
+    """A binary cargo already built (`cargo test` builds bins and examples), else None."""
+    target = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target"))
+    path = target / "debug" / kind / name if kind else target / "debug" / name
+    return path if path.exists() else None
+
+
 @pytest.fixture(scope="module")
 def outdir(tmp_path_factory):
     out = tmp_path_factory.mktemp("depth")
+    example = _built("examples", "write_depth_mcap")
+    command = [str(example)] if example else ["cargo", "run", "--quiet", "-p", "ereformer-core", "--example", "write_depth_mcap", "--"]
     subprocess.run(
-        ["cargo", "run", "--quiet", "-p", "ereformer-core", "--example", "write_depth_mcap", "--", str(out)],
+        [*command, str(out)],
         cwd=REPO,
         env=os.environ.copy(),
         check=True,

@@ -343,18 +343,31 @@ fn ctrl_c_leaves_a_complete_output_of_the_bins_done() {
     // Wait until the job is running (its partial output exists), then interrupt it.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
     loop {
-        let started = std::fs::read_dir(dir.path()).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().contains("partial"));
+        let started = std::fs::read_dir(dir.path())
+            .unwrap()
+            .any(|e| e.unwrap().file_name().to_string_lossy().contains("partial"));
         if started || std::time::Instant::now() > deadline {
             break;
         }
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
     std::thread::sleep(std::time::Duration::from_millis(1500));
-    Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     let status = child.wait().unwrap();
     assert_eq!(status.code(), Some(130), "interrupted runs exit with 130");
     let msgs = mcap_depth_messages(&out, "/dvs/depth");
-    assert!(!msgs.is_empty() && msgs.len() < 500, "{} frames", msgs.len());
-    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n.to_string_lossy().contains("partial")).collect();
+    assert!(
+        !msgs.is_empty() && msgs.len() < 500,
+        "{} frames",
+        msgs.len()
+    );
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .filter(|n| n.to_string_lossy().contains("partial"))
+        .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }

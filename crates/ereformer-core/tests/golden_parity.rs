@@ -120,6 +120,11 @@ mod wgpu {
 
     #[test]
     fn wgpu_matches_golden_64x96() {
-        check_run_on("tiny.safetensors", "tiny.golden64x96.safetensors", 2, &device());
+        check_run_on(
+            "tiny.safetensors",
+            "tiny.golden64x96.safetensors",
+            2,
+            &device(),
+        );
     }
 }
