@@ -153,7 +153,8 @@ pub fn depth_topic_for(input_topic: &str) -> String {
 /// The time between the first and last message of the file, from its summary statistics.
 fn recording_span_us(input: &Path) -> Option<i64> {
     let mut file = std::io::BufReader::new(std::fs::File::open(input).ok()?);
-    let stats = crate::events::mcap_reader::read_summary(&mut file)?.stats?;
+    let end = crate::events::mcap_reader::FileEnd::probe(&mut file).ok()?;
+    let stats = crate::events::mcap_reader::read_summary(&mut file, &end)?.stats?;
     let span_ns = stats
         .message_end_time
         .checked_sub(stats.message_start_time)?;
