@@ -46,6 +46,9 @@ fn check_run_on(
     let golden = read_safetensors(&golden(golden_file));
     let mut checked = BTreeSet::new();
     let mut worst = (0.0f32, String::new());
+    // Every mismatch is listed, not just the first by name, so a divergence can be traced to
+    // the first layer (in network order) where it starts.
+    let mut failures = Vec::new();
     for step in 0..steps {
         let input = &golden[&format!("step{step}.input")];
         let mut trace = Trace::default();
@@ -69,10 +72,9 @@ fn check_run_on(
             } else {
                 5e-5 * max_abs(&expected.values).max(1.0)
             };
-            assert!(
-                diff <= bound,
-                "{key}: max |rust − golden| = {diff:e} > {bound:e}"
-            );
+            if diff > bound {
+                failures.push(format!("{key}: max |rust − golden| = {diff:e} > {bound:e}"));
+            }
             let rel = diff / max_abs(&expected.values).max(1.0);
             if rel > worst.0 {
                 worst = (rel, key.clone());
@@ -80,6 +82,7 @@ fn check_run_on(
             checked.insert(key);
         }
     }
+    assert!(failures.is_empty(), "{} mismatches:\n{}", failures.len(), failures.join("\n"));
     let all: BTreeSet<String> = golden.keys().cloned().collect();
     let missed: Vec<_> = all.difference(&checked).collect();
     assert!(
@@ -123,11 +126,7 @@ mod wgpu {
         Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
     }
 
-    // Known failure (issue 6): on burn's wgpu backend (lavapipe) everything up to the decoder
-    // matches, but PatchSplitting1 differs (max 6.5 vs 1.2e-4): the split's gather after a
-    // transposed reshape. Run with `--ignored` while fixing it.
     #[test]
-    #[ignore = "wgpu PatchSplitting diverges from the golden data; see issue 6"]
     fn wgpu_matches_golden_48x80() {
         check_run_on(
             "tiny.pth.tar",
@@ -139,7 +138,6 @@ mod wgpu {
     }
 
     #[test]
-    #[ignore = "wgpu PatchSplitting diverges from the golden data; see issue 6"]
     fn wgpu_matches_golden_64x96() {
         check_run_on(
             "tiny.safetensors",

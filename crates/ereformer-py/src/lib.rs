@@ -498,7 +498,7 @@ impl NativeState {
         let mut out = Vec::with_capacity(4);
         for s in states {
             let [b, n, c] = s.dims();
-            let values = s.clone().into_data().try_to_vec::<f32>().map_err(|e| {
+            let values = ereformer_core::model::snapshot(s).try_to_vec::<f32>().map_err(|e| {
                 value_error("InternalError", format!("cannot read the state: {e:?}")).into_py(py)
             })?;
             let a = Array3::from_shape_vec((b, n, c), values)

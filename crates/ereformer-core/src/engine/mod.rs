@@ -418,8 +418,7 @@ fn burn_to_native(
     let mut native = CpuState::zeros(net, b, h, w);
     if let Some(states) = &state.states {
         for (i, s) in states.iter().enumerate() {
-            let values = s
-                .to_data()
+            let values = crate::model::snapshot(s)
                 .convert::<f32>()
                 .try_into_vec::<f32>()
                 .map_err(|e| EngineError::State(format!("cannot read state {i}: {e:?}")))?;

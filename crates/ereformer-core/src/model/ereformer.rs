@@ -146,7 +146,7 @@ impl Trace {
     fn record<const D: usize>(trace: &mut Option<&mut Trace>, name: &str, tensor: &Tensor<D>) {
         if let Some(trace) = trace.as_deref_mut() {
             if trace.record_tensors {
-                trace.tensors.insert(name.to_owned(), tensor.to_data());
+                trace.tensors.insert(name.to_owned(), super::snapshot(tensor));
             }
         }
     }

@@ -19,3 +19,14 @@ pub mod swin;
 
 pub use config::{EreformerConfig, Preset};
 pub use ereformer::{Ereformer, RecurrentState, Resolution, Stage, Trace};
+
+/// The values of a tensor that stays in use, read through a fresh copy.
+///
+/// On burn 0.22's wgpu backend (with fusion; seen on Mesa's lavapipe) reading a tensor whose
+/// buffer a later operation then overwrites in place can return the overwritten values: the
+/// golden parity test saw every traced block input come back wrong while the network's own
+/// results were right. Reading a copy that nothing else will touch gives the values as they
+/// were. On the CPU backend the copy is just one more elementwise pass.
+pub fn snapshot<const D: usize>(tensor: &burn::tensor::Tensor<D>) -> burn::tensor::TensorData {
+    (tensor.clone() * 1.0).into_data()
+}
