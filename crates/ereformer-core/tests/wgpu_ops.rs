@@ -2,7 +2,7 @@
 //! the CPU (in CI on Mesa's lavapipe), each checked on its own so a backend bug points at one op.
 #![cfg(feature = "wgpu")]
 
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 fn wgpu() -> Device {
     Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)
