@@ -381,35 +381,25 @@ pub fn packed_gemm(
         });
 }
 
-/// Whether linear layers use [`PackedB`] products (process-wide; for benchmarks). Off by
-/// default: the auto-vectorised microkernel measured 2.5× slower than matrixmultiply on the
-/// network's shapes (it needs a hand-written AVX-512 kernel to pay off).
-static PACKED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-pub fn set_packed_linear(on: bool) {
-    PACKED.store(on, Ordering::Relaxed);
-}
-
 /// A linear layer `y = x·Wᵀ + b`, the weight kept as burn stores it: `[in, out]` row-major,
-/// which is exactly the right-hand operand (and, where the width allows, pre-packed too).
+/// which is exactly the right-hand operand. (No pre-packed copy: [`packed_gemm`]'s portable
+/// micro-kernel measured 2.5× slower than matrixmultiply on the network's shapes, and a second
+/// copy of every weight would cost as much memory as the weights themselves.)
 #[derive(Debug, Clone)]
 pub struct Linear {
     pub weight: Vec<f32>,
     pub bias: Option<Vec<f32>>,
     pub d_in: usize,
     pub d_out: usize,
-    pub packed: Option<PackedB>,
 }
 
 impl Linear {
     pub fn new(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Self {
-        let packed = PackedB::new(&weight, d_in, d_out);
         Self {
             weight,
             bias,
             d_in,
             d_out,
-            packed,
         }
     }
 
