@@ -6,7 +6,8 @@
 //!
 //! Data flows one way: bytes → [`events`] → [`binning`] → [`tensors`] → [`engine`] (running
 //! the [`model`] with weights from [`weights`]) → depth → [`output`]; [`eval`] scores depth
-//! against ground truth with the reference's metrics.
+//! against ground truth with the reference's metrics; [`sim`] makes labelled event data from
+//! procedural scenes.
 
 pub mod atomic;
 pub mod binning;
@@ -17,5 +18,6 @@ pub mod events;
 pub mod model;
 pub mod output;
 pub mod pipeline;
+pub mod sim;
 pub mod tensors;
 pub mod weights;

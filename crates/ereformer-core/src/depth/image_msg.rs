@@ -2,15 +2,39 @@
 //! CDR and ROS 1 decoding for ground truth (`shared/specs/event-formats.md` §2.1, §2.2).
 //! Depth follows REP 118: `32FC1` metres or `16UC1` millimetres with 0 = no depth.
 //!
-//! The event reader has its own CDR code for event packets; this module only needs the one
-//! fixed layout, so a full serializer would be more code than the message.
+//! Encoding uses the field writers of [`crate::events::cdr`] and [`crate::events::ros1`];
+//! decoding keeps its own small cursor, whose errors name image fields.
 
 use std::borrow::Cow;
 
 use ndarray::Array2;
 
+use crate::events::cdr::CdrWriter;
+use crate::events::ros1::Ros1Writer;
+
 /// Schema name written to MCAP (the ROS 2 spelling).
 pub const IMAGE_SCHEMA_NAME: &str = "sensor_msgs/msg/Image";
+
+/// Schema name in ROS 1 files (MVSEC's converted bags).
+pub const IMAGE_SCHEMA_NAME_ROS1: &str = "sensor_msgs/Image";
+
+/// The `ros1msg` schema text, dependencies concatenated as rosbag stores them.
+pub const IMAGE_ROS1MSG: &str = "\
+# This message contains an uncompressed image
+Header header
+uint32 height
+uint32 width
+string encoding
+uint8 is_bigendian
+uint32 step
+uint8[] data
+
+================================================================================
+MSG: std_msgs/Header
+uint32 seq
+time stamp
+string frame_id
+";
 
 /// The `ros2msg` schema text, dependencies concatenated in the layout `ros2 bag` writes and
 /// `mcap-ros2-support` parses (80 `=`, then `MSG: pkg/Type`).
@@ -84,46 +108,30 @@ const NS_PER_S: u64 = 1_000_000_000;
 /// ROS 2 CDR, little-endian, as `rmw`/rosbag2 writes it: alignment is measured from the byte
 /// after the 4-byte encapsulation header.
 pub fn encode_cdr(msg: &ImageMsg<'_>) -> Vec<u8> {
-    let mut out = Vec::with_capacity(64 + msg.frame_id.len() + msg.encoding.len() + msg.data.len());
-    out.extend_from_slice(&[0x00, 0x01, 0x00, 0x00]);
-    let mut w = CdrWriter { out };
-    // builtin_interfaces/Time's sec is int32: stamps past 2038 do not fit, so saturate rather
-    // than wrap into the past.
-    let sec = (msg.stamp_ns / NS_PER_S).min(i32::MAX as u64) as i32;
-    w.u32(sec as u32);
-    w.u32((msg.stamp_ns % NS_PER_S) as u32);
+    let mut w = CdrWriter::with_capacity(60 + msg.frame_id.len() + msg.encoding.len() + msg.data.len());
+    w.time_ns(msg.stamp_ns);
     w.string(&msg.frame_id);
     w.u32(msg.height);
     w.u32(msg.width);
     w.string(&msg.encoding);
-    w.out.push(msg.is_bigendian as u8);
+    w.bool(msg.is_bigendian);
     w.u32(msg.step);
-    w.u32(msg.data.len() as u32);
-    w.out.extend_from_slice(&msg.data);
-    w.out
+    w.byte_sequence(&msg.data);
+    w.finish()
 }
 
-struct CdrWriter {
-    out: Vec<u8>,
-}
-
-impl CdrWriter {
-    fn align(&mut self, n: usize) {
-        // Offsets count from the end of the encapsulation header; n is 1, 2, 4 or 8.
-        while (self.out.len() - 4) & (n - 1) != 0 {
-            self.out.push(0);
-        }
-    }
-    fn u32(&mut self, v: u32) {
-        self.align(4);
-        self.out.extend_from_slice(&v.to_le_bytes());
-    }
-    fn string(&mut self, s: &str) {
-        // The length counts the terminating NUL.
-        self.u32(s.len() as u32 + 1);
-        self.out.extend_from_slice(s.as_bytes());
-        self.out.push(0);
-    }
+/// ROS 1, as MVSEC's bags (and their MCAP conversions) carry depth. ROS 1 headers have a
+/// `seq`, which the message itself does not keep, so the caller passes it.
+pub fn encode_ros1(msg: &ImageMsg<'_>, seq: u32) -> Vec<u8> {
+    let mut w = Ros1Writer::with_capacity(40 + msg.frame_id.len() + msg.encoding.len() + msg.data.len());
+    w.header(seq, msg.stamp_ns, &msg.frame_id);
+    w.u32(msg.height);
+    w.u32(msg.width);
+    w.string(&msg.encoding);
+    w.bool(msg.is_bigendian);
+    w.u32(msg.step);
+    w.byte_array(&msg.data);
+    w.finish()
 }
 
 struct Cursor<'a> {
@@ -378,6 +386,15 @@ mod tests {
         let d = msg.depth_metres().unwrap();
         assert_eq!(d[[0, 0]], 1.5);
         assert!(d[[0, 1]].is_nan());
+    }
+
+    #[test]
+    fn ros1_round_trip() {
+        let msg = sample();
+        let bytes = encode_ros1(&msg, 9);
+        assert_eq!(&bytes[..4], &9u32.to_le_bytes());
+        assert_eq!(bytes.len(), 12 + 4 + 3 + 8 + 4 + 5 + 1 + 4 + 4 + 24);
+        assert_eq!(decode_ros1(&bytes).unwrap(), msg);
     }
 
     #[test]

@@ -1,7 +1,9 @@
-//! ROS 2 plain CDR reader (spec `event-formats.md` §2.2).
+//! ROS 2 plain CDR reader and writer (spec `event-formats.md` §2.2).
 //!
 //! Little-endian XCDR1 only: the 4-byte encapsulation header must be `00 01`. Every primitive
 //! of size n is aligned to n bytes measured from the first byte after that header (the origin).
+//! The writer exists for the messages ereformer itself produces (depth images, simulated
+//! events and poses), so it covers just the primitives those need.
 
 use super::error::DecodeError;
 
@@ -150,6 +152,94 @@ impl<'a> CdrReader<'a> {
     }
 }
 
+/// Builds one CDR little-endian message: the encapsulation header, then fields aligned from
+/// the origin exactly as [`CdrReader`] expects them.
+#[derive(Debug, Clone)]
+pub struct CdrWriter {
+    out: Vec<u8>,
+}
+
+impl Default for CdrWriter {
+    fn default() -> Self {
+        Self::with_capacity(64)
+    }
+}
+
+impl CdrWriter {
+    /// A message with room for `capacity` bytes after the header.
+    pub fn with_capacity(capacity: usize) -> Self {
+        let mut out = Vec::with_capacity(4 + capacity);
+        out.extend_from_slice(&[0x00, 0x01, 0x00, 0x00]);
+        Self { out }
+    }
+
+    #[inline(always)]
+    fn align(&mut self, n: usize) {
+        // n is 1, 2, 4 or 8; offsets count from the end of the encapsulation header.
+        while (self.out.len() - 4) & (n - 1) != 0 {
+            self.out.push(0);
+        }
+    }
+
+    #[inline(always)]
+    pub fn u8(&mut self, v: u8) {
+        self.out.push(v);
+    }
+
+    #[inline(always)]
+    pub fn bool(&mut self, v: bool) {
+        self.out.push(v as u8);
+    }
+
+    #[inline(always)]
+    pub fn u16(&mut self, v: u16) {
+        self.align(2);
+        self.out.extend_from_slice(&v.to_le_bytes());
+    }
+
+    #[inline(always)]
+    pub fn u32(&mut self, v: u32) {
+        self.align(4);
+        self.out.extend_from_slice(&v.to_le_bytes());
+    }
+
+    #[inline(always)]
+    pub fn i32(&mut self, v: i32) {
+        self.u32(v as u32);
+    }
+
+    #[inline(always)]
+    pub fn f64(&mut self, v: f64) {
+        self.align(8);
+        self.out.extend_from_slice(&v.to_le_bytes());
+    }
+
+    /// A `string`: the length counts the terminating NUL.
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.out.extend_from_slice(s.as_bytes());
+        self.out.push(0);
+    }
+
+    /// A `sequence<uint8>`: u32 count, then the bytes unaligned.
+    pub fn byte_sequence(&mut self, bytes: &[u8]) {
+        self.u32(bytes.len() as u32);
+        self.out.extend_from_slice(bytes);
+    }
+
+    /// `builtin_interfaces/Time` from ns since the epoch. `sec` is int32: stamps past 2038 do
+    /// not fit, so they saturate rather than wrap into the past.
+    pub fn time_ns(&mut self, ns: u64) {
+        self.i32((ns / 1_000_000_000).min(i32::MAX as u64) as i32);
+        self.u32((ns % 1_000_000_000) as u32);
+    }
+
+    /// The finished message, header included.
+    pub fn finish(self) -> Vec<u8> {
+        self.out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -180,6 +270,30 @@ mod tests {
         ));
         assert!(CdrReader::new(&[0, 3, 0, 0]).is_err());
         assert!(CdrReader::new(&[0, 1]).is_err());
+    }
+
+    #[test]
+    fn writer_output_reads_back() {
+        let mut w = CdrWriter::default();
+        w.u8(7);
+        w.u32(5);
+        w.u16(9);
+        w.f64(1.25);
+        w.string("camera");
+        w.bool(true);
+        w.u16(3);
+        let d = w.finish();
+        // u8@0, u32@4, u16@8, f64@16, string len@24 + 7 bytes, bool@35, u16@36.
+        assert_eq!(d.len(), 4 + 38);
+        let mut r = CdrReader::new(&d).unwrap();
+        assert_eq!(r.u8("a").unwrap(), 7);
+        assert_eq!(r.u32("b").unwrap(), 5);
+        assert_eq!(r.u16("c").unwrap(), 9);
+        assert_eq!(f64::from_bits(r.u64("d").unwrap()), 1.25);
+        assert_eq!(r.string("e").unwrap(), "camera");
+        assert!(r.bool("f").unwrap());
+        assert_eq!(r.u16("g").unwrap(), 3);
+        assert_eq!(r.remaining(), 0);
     }
 
     #[test]

@@ -1,4 +1,5 @@
-//! ROS 1 serialization reader (spec `event-formats.md` §2.1): little-endian, no alignment.
+//! ROS 1 serialization reader and writer (spec `event-formats.md` §2.1): little-endian, no
+//! alignment.
 
 use super::error::DecodeError;
 
@@ -92,6 +93,74 @@ impl<'a> Ros1Reader<'a> {
     }
 }
 
+/// Builds one ROS 1-serialised message (the writer's side of [`Ros1Reader`]).
+#[derive(Debug, Clone, Default)]
+pub struct Ros1Writer {
+    out: Vec<u8>,
+}
+
+impl Ros1Writer {
+    pub fn with_capacity(capacity: usize) -> Self {
+        Self {
+            out: Vec::with_capacity(capacity),
+        }
+    }
+
+    #[inline(always)]
+    pub fn u8(&mut self, v: u8) {
+        self.out.push(v);
+    }
+
+    #[inline(always)]
+    pub fn bool(&mut self, v: bool) {
+        self.out.push(v as u8);
+    }
+
+    #[inline(always)]
+    pub fn u16(&mut self, v: u16) {
+        self.out.extend_from_slice(&v.to_le_bytes());
+    }
+
+    #[inline(always)]
+    pub fn u32(&mut self, v: u32) {
+        self.out.extend_from_slice(&v.to_le_bytes());
+    }
+
+    #[inline(always)]
+    pub fn f64(&mut self, v: f64) {
+        self.out.extend_from_slice(&v.to_le_bytes());
+    }
+
+    /// A `string`: u32 length, then the bytes (no NUL).
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32);
+        self.out.extend_from_slice(s.as_bytes());
+    }
+
+    /// A `uint8[]`: u32 count, then the bytes.
+    pub fn byte_array(&mut self, bytes: &[u8]) {
+        self.u32(bytes.len() as u32);
+        self.out.extend_from_slice(bytes);
+    }
+
+    /// A `time` from ns since the epoch (`u32 secs`, saturating after 2106, `u32 nsecs`).
+    pub fn time_ns(&mut self, ns: u64) {
+        self.u32((ns / 1_000_000_000).min(u32::MAX as u64) as u32);
+        self.u32((ns % 1_000_000_000) as u32);
+    }
+
+    /// `std_msgs/Header`: `seq`, `stamp`, `frame_id`.
+    pub fn header(&mut self, seq: u32, stamp_ns: u64, frame_id: &str) {
+        self.u32(seq);
+        self.time_ns(stamp_ns);
+        self.string(frame_id);
+    }
+
+    pub fn finish(self) -> Vec<u8> {
+        self.out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,6 +176,23 @@ mod tests {
         assert_eq!(r.u32("b").unwrap(), 5);
         assert_eq!(r.string("c").unwrap(), "ab");
         assert!(r.u8("d").is_err());
+    }
+
+    #[test]
+    fn writer_output_reads_back() {
+        let mut w = Ros1Writer::default();
+        w.header(3, 5_000_000_007, "cam");
+        w.bool(true);
+        w.byte_array(&[1, 2]);
+        let d = w.finish();
+        assert_eq!(d.len(), 4 + 8 + 4 + 3 + 1 + 4 + 2);
+        let mut r = Ros1Reader::new(&d);
+        assert_eq!(r.u32("seq").unwrap(), 3);
+        assert_eq!(r.u32("secs").unwrap(), 5);
+        assert_eq!(r.u32("nsecs").unwrap(), 7);
+        assert_eq!(r.string("frame_id").unwrap(), "cam");
+        assert!(r.bool("b").unwrap());
+        assert_eq!(r.byte_array("a").unwrap(), &[1, 2]);
     }
 
     #[test]

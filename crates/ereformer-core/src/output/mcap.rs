@@ -8,6 +8,7 @@ use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Write};
+use std::path::Path;
 
 use ::mcap::records::{MessageHeader, Metadata};
 use ::mcap::{Compression, WriteOptions, Writer};
@@ -36,18 +37,11 @@ pub struct McapDepthWriter {
 impl McapDepthWriter {
     pub fn create(config: &OutputConfig) -> Result<Self, OutputError> {
         let units = check_units(config, &[DepthUnits::Metres, DepthUnits::Millimetres])?;
-        let (file, partial) = PartialFile::create(&config.path, config.force)?;
+        let (mut writer, partial) = create_mcap(&config.path, config.force, "ros2")?;
         let err = |source| OutputError::Mcap {
             path: config.path.clone(),
             source,
         };
-        let options = WriteOptions::new()
-            .profile("ros2")
-            .library(format!("ereformer {}", env!("CARGO_PKG_VERSION")))
-            .compression(Some(Compression::Zstd))
-            // Single-threaded zstd: one code path, and the output cannot depend on the machine.
-            .compression_threads(0);
-        let mut writer = options.create(BufWriter::new(file)).map_err(err)?;
         // Metadata first: written after add_schema it would close a chunk holding only the
         // schema and channels, a chunk without messages.
         let n = config.normalization;
@@ -181,25 +175,60 @@ impl DepthWriter for McapDepthWriter {
         Ok(())
     }
 
-    fn finish(mut self) -> Result<Summary, OutputError> {
-        self.writer.finish().map_err(|e| self.err(e))?;
-        let path = self.config.path.clone();
-        let io = |source| OutputError::Io {
-            path: path.clone(),
-            source,
-        };
+    fn finish(self) -> Result<Summary, OutputError> {
         let McapDepthWriter {
             writer,
             partial,
             progress,
+            config,
             ..
         } = self;
-        let mut buffered = writer.into_inner();
-        buffered.flush().map_err(io)?;
-        let file = buffered.into_inner().map_err(|e| io(e.into_error()))?;
-        file.sync_all().map_err(io)?;
-        drop(file);
-        let path = partial.commit()?;
+        let path = commit_mcap(writer, partial, &config.path)?;
         Ok(progress.summary(path, OutputFormat::Mcap))
     }
+}
+
+/// Opens `path` for an MCAP file written atomically (see [`crate::atomic`]): zstd chunks,
+/// message indexes and a summary, so viewers can seek.
+pub(crate) fn create_mcap(
+    path: &Path,
+    force: bool,
+    profile: &str,
+) -> Result<(Writer<BufWriter<File>>, PartialFile), OutputError> {
+    let (file, partial) = PartialFile::create(path, force)?;
+    let options = WriteOptions::new()
+        .profile(profile)
+        .library(format!("ereformer {}", env!("CARGO_PKG_VERSION")))
+        .compression(Some(Compression::Zstd))
+        // Single-threaded zstd: one code path, and the output cannot depend on the machine.
+        .compression_threads(0);
+    let writer = options
+        .create(BufWriter::new(file))
+        .map_err(|source| OutputError::Mcap {
+            path: path.to_owned(),
+            source,
+        })?;
+    Ok((writer, partial))
+}
+
+/// Writes the summary, flushes and syncs the file, and renames it onto `path`.
+pub(crate) fn commit_mcap(
+    mut writer: Writer<BufWriter<File>>,
+    partial: PartialFile,
+    path: &Path,
+) -> Result<std::path::PathBuf, OutputError> {
+    writer.finish().map_err(|source| OutputError::Mcap {
+        path: path.to_owned(),
+        source,
+    })?;
+    let io = |source| OutputError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let mut buffered = writer.into_inner();
+    buffered.flush().map_err(io)?;
+    let file = buffered.into_inner().map_err(|e| io(e.into_error()))?;
+    file.sync_all().map_err(io)?;
+    drop(file);
+    Ok(partial.commit()?)
 }

@@ -1,0 +1,99 @@
+//! `ereformer simulate` at a tiny size: it writes a sequence that `ereformer info` reads,
+//! reports what it made, keeps existing outputs without --force, and makes numbered sets.
+
+use std::process::Command;
+
+use serde_json::Value;
+
+fn ereformer() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ereformer"))
+}
+
+const TINY: [&str; 6] = ["--resolution", "40x30", "--duration", "0.2", "--seed", "3"];
+
+#[test]
+fn simulate_writes_a_recording_info_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sim.mcap");
+    let run = ereformer()
+        .arg("simulate")
+        .arg("-o")
+        .arg(&out)
+        .args(TINY)
+        .arg("--json")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{stderr}");
+    assert!(stderr.contains("1 sequence") && stderr.contains("realtime"), "{stderr}");
+    let json: Value = serde_json::from_slice(&run.stdout).unwrap();
+    let s = &json[0];
+    assert_eq!(s["depth_frames"], 5, "{s}");
+    assert_eq!((s["width"].as_u64(), s["height"].as_u64()), (Some(40), Some(30)));
+    let events = s["events"].as_u64().unwrap();
+    assert!(events > 0);
+
+    let info = ereformer().args(["info", "--json"]).arg(&out).output().unwrap();
+    assert!(info.status.success(), "{}", String::from_utf8_lossy(&info.stderr));
+    let info: Value = serde_json::from_slice(&info.stdout).unwrap();
+    let topics = info["topics"].as_array().unwrap();
+    let ev = topics
+        .iter()
+        .find(|t| t["topic"] == "/davis/left/events")
+        .unwrap();
+    assert_eq!(ev["schema"], "dvs_msgs/EventArray");
+    assert_eq!(ev["events"].as_u64(), Some(events));
+    let depth = topics
+        .iter()
+        .find(|t| t["topic"] == "/davis/left/depth_image_raw")
+        .unwrap();
+    assert_eq!(depth["messages"], 5);
+
+    // The output exists: refused without --force, replaced with it.
+    let again = ereformer().arg("simulate").arg("-o").arg(&out).args(TINY).output().unwrap();
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("exists"));
+    let forced = ereformer()
+        .arg("simulate")
+        .arg("-o")
+        .arg(&out)
+        .args(TINY)
+        .args(["--force", "--quiet", "--profile", "ros2"])
+        .output()
+        .unwrap();
+    assert!(forced.status.success(), "{}", String::from_utf8_lossy(&forced.stderr));
+}
+
+#[test]
+fn simulate_sets_and_bad_options() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("set");
+    let run = ereformer()
+        .arg("simulate")
+        .arg("-o")
+        .arg(&set)
+        .args(["--resolution", "24x18", "--duration", "0.1", "--sequences", "2", "-q"])
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(set.join("seq_0000.mcap").is_file() && set.join("seq_0001.mcap").is_file());
+
+    for bad in [
+        &["--resolution", "0x10"][..],
+        &["--duration", "-1"],
+        &["--threshold", "0"],
+        &["--depth-hz", "0"],
+    ] {
+        let out = ereformer()
+            .arg("simulate")
+            .arg("-o")
+            .arg(dir.path().join("bad.mcap"))
+            .args(bad)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{bad:?} accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{bad:?}: {err}");
+    }
+    assert!(!dir.path().join("bad.mcap").exists());
+}
