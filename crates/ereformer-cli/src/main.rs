@@ -25,6 +25,8 @@ enum Command {
     Predict(commands::predict::PredictArgs),
     /// Score predicted depth against ground truth with the reference's metrics.
     Eval(commands::eval::EvalArgs),
+    /// Train the network on recordings with ground-truth depth.
+    Train(commands::train::TrainArgs),
     /// Topics, message types, event counts, sensor size and time span of a recording.
     Info(commands::info::InfoArgs),
 }
@@ -39,6 +41,7 @@ fn main() -> std::process::ExitCode {
         Command::Predict(args) => commands::predict::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Info(args) => commands::info::run(args),
+        Command::Train(args) => commands::train::run_command(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

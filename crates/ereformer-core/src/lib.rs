@@ -18,4 +18,5 @@ pub mod model;
 pub mod output;
 pub mod pipeline;
 pub mod tensors;
+pub mod train;
 pub mod weights;

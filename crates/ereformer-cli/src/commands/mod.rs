@@ -7,6 +7,7 @@ pub mod infer;
 pub mod info;
 pub mod init;
 pub mod predict;
+pub mod train;
 
 use std::path::{Path, PathBuf};
 

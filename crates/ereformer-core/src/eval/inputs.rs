@@ -342,6 +342,19 @@ pub fn scan_depth_topic(path: &Path, topic: Option<&str>) -> Result<DepthTopic, 
     })
 }
 
+/// Every depth map of `topic`, in metres, with its header stamp (stream order). For training
+/// sets, which are read once and kept ([`crate::train`]); evaluation streams instead.
+pub fn read_depth_maps(path: &Path, topic: &str) -> Result<Vec<(u64, Array2<f32>)>, EvalError> {
+    let mut stream = McapStream::open(path)?;
+    let want = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == topic;
+    let mut maps = Vec::new();
+    while let Some(msg) = stream.next(&want)? {
+        let stamp = decode_image(path, &msg.channel, &msg.data)?.stamp_ns;
+        maps.push((stamp, depth_of(path, &msg)?));
+    }
+    Ok(maps)
+}
+
 /// For each prediction (by index), the target whose stamp is nearest, if within
 /// `tolerance_ns`; ties go to the earlier target. Stamps may come in any order.
 pub fn pair_by_stamp(pred: &[u64], target: &[u64], tolerance_ns: u64) -> Vec<(usize, usize)> {

@@ -2,9 +2,10 @@
 //! units with their carried states, the bottleneck, the decoder with PatchSplitting and CASC
 //! skip connections, and the head.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
 
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::nn::LayerNorm;
 use burn::tensor::{Device, Tensor, TensorData};
 
@@ -18,7 +19,10 @@ use super::patch_embed::PatchEmbed;
 use super::patch_merge::PatchMerging;
 use super::patch_split::PatchSplitting;
 use super::swin::SwinBlock;
-use crate::weights::{Checkpoint, CheckpointFormat, Init, Result, WeightLoader};
+use crate::weights::{
+    param_id_for, Checkpoint, CheckpointFormat, Init, ParamEntry, ParamLayout, RawTensor, Result,
+    TensorValues, WeightLoader, WeightsError,
+};
 
 /// Side of the grids the GRViT position embeddings were learnt on, at scale 0 (224/4).
 const POS_EMBED_GRID: usize = 56;
@@ -62,6 +66,9 @@ pub struct Ereformer {
     pub decoders: Vec<DecoderScale>,
     pub head: Head,
     pub window: usize,
+    /// The checkpoint keys the network was built from, to write it back ([`Ereformer::export`]).
+    #[module(skip)]
+    pub keys: Arc<[ParamEntry]>,
 }
 
 /// Everything that depends on the input size but not on the step: window layouts and masks,
@@ -319,7 +326,59 @@ impl Ereformer {
             decoders,
             head: Head::load(vb, c[0])?,
             window: ws,
+            keys: vb.built().into(),
         })
+    }
+
+    /// The current parameters under the reference's keys (spec §12), index buffers included:
+    /// what a checkpoint of this network holds (a trained network is saved from this).
+    pub fn export(&self) -> Result<BTreeMap<String, RawTensor>> {
+        struct Collect(HashMap<ParamId, (Vec<usize>, Vec<f32>)>);
+        impl ModuleVisitor for Collect {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let data = param.val().into_data();
+                let shape = data.shape.to_vec();
+                if let Ok(values) = data.convert::<f32>().into_vec::<f32>() {
+                    self.0.insert(param.id, (shape, values));
+                }
+            }
+        }
+        let mut collect = Collect(HashMap::new());
+        self.visit(&mut collect);
+        let mut out = BTreeMap::new();
+        for entry in self.keys.iter() {
+            let raw = match &entry.layout {
+                ParamLayout::Index(shape, values) => RawTensor {
+                    shape: shape.clone(),
+                    values: TensorValues::I64(values.clone()),
+                },
+                layout => {
+                    let (shape, values) = collect
+                        .0
+                        .remove(&param_id_for(&entry.key))
+                        .ok_or_else(|| WeightsError::Write {
+                            path: "<network>".into(),
+                            reason: format!("parameter `{}` is not in the network", entry.key),
+                        })?;
+                    match (layout, shape.as_slice()) {
+                        (ParamLayout::Transposed, &[rows, cols]) => RawTensor {
+                            shape: vec![cols, rows],
+                            values: TensorValues::F32(
+                                (0..cols * rows)
+                                    .map(|k| values[(k % rows) * cols + k / rows])
+                                    .collect(),
+                            ),
+                        },
+                        _ => RawTensor {
+                            shape,
+                            values: TensorValues::F32(values),
+                        },
+                    }
+                }
+            };
+            out.insert(entry.key.clone(), raw);
+        }
+        Ok(out)
     }
 
     /// Expands every relative position bias table once, for inference (see

@@ -3,7 +3,7 @@
 use std::cell::RefCell;
 use std::collections::BTreeSet;
 
-use burn::module::Param;
+use burn::module::{Param, ParamId};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -20,6 +20,37 @@ enum Source<'a> {
     Init(&'a RefCell<Initializer>),
 }
 
+/// How a built parameter relates to its checkpoint tensor.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ParamLayout {
+    /// Stored as in the checkpoint.
+    Plain,
+    /// A Linear weight: burn keeps `[in, out]`, the checkpoint `[out, in]`.
+    Transposed,
+    /// An int64 index buffer the model derives (not a parameter): its shape and values.
+    Index(Vec<usize>, Vec<i64>),
+}
+
+/// One checkpoint key the network was built from, so that the trained parameters can be
+/// written back under the reference's keys ([`crate::model::Ereformer::export`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ParamEntry {
+    pub key: String,
+    pub layout: ParamLayout,
+}
+
+/// The parameter id of the tensor stored under `key`: derived from the key (FNV-1a), not drawn,
+/// so that an optimiser state saved by one process (keyed by parameter id) applies to the same
+/// network loaded again by another (`ereformer train --resume`).
+pub fn param_id_for(key: &str) -> ParamId {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in key.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    ParamId::from(h)
+}
+
 /// Gives out a checkpoint's tensors by key with their shapes checked, and remembers which
 /// keys were taken so that [`WeightLoader::finish`] can reject a checkpoint with tensors the
 /// model does not use (the reference loads strictly).
@@ -31,16 +62,46 @@ pub struct WeightLoader<'a> {
     device: Device,
     prefix: String,
     used: &'a RefCell<BTreeSet<String>>,
+    built: &'a RefCell<Vec<ParamEntry>>,
 }
 
 impl<'a> WeightLoader<'a> {
-    fn root(source: Source<'a>, device: Device, used: &'a RefCell<BTreeSet<String>>) -> Self {
+    fn root(
+        source: Source<'a>,
+        device: Device,
+        used: &'a RefCell<BTreeSet<String>>,
+        built: &'a RefCell<Vec<ParamEntry>>,
+    ) -> Self {
         Self {
             source,
             device,
             prefix: String::new(),
             used,
+            built,
         }
+    }
+
+    /// Every key built so far, in build order.
+    pub fn built(&self) -> Vec<ParamEntry> {
+        self.built.borrow().clone()
+    }
+
+    fn note(&self, key: String, layout: ParamLayout) {
+        self.built.borrow_mut().push(ParamEntry { key, layout });
+    }
+
+    /// A trainable parameter holding `tensor`, identified by its key.
+    fn keyed_param<const D: usize>(
+        &self,
+        key: String,
+        tensor: Tensor<D>,
+        layout: ParamLayout,
+    ) -> Param<Tensor<D>> {
+        // `from_tensor` marks the parameter trainable; only its id is replaced.
+        let (_, tensor, mapper) = Param::from_tensor(tensor).consume();
+        let param = Param::from_mapped_value(param_id_for(&key), tensor, mapper);
+        self.note(key, layout);
+        param
     }
 
     /// Runs `build` with a loader that draws every tensor afresh (reference-style
@@ -52,8 +113,9 @@ impl<'a> WeightLoader<'a> {
         build: impl FnOnce(&WeightLoader<'_>) -> Result<T>,
     ) -> Result<(T, std::collections::BTreeMap<String, RawTensor>)> {
         let used = RefCell::new(BTreeSet::new());
+        let built = RefCell::new(Vec::new());
         let init = RefCell::new(Initializer::new(seed));
-        let loader = WeightLoader::root(Source::Init(&init), device.clone(), &used);
+        let loader = WeightLoader::root(Source::Init(&init), device.clone(), &used, &built);
         let built = build(&loader)?;
         Ok((built, init.into_inner().into_tensors()))
     }
@@ -67,7 +129,13 @@ impl<'a> WeightLoader<'a> {
         build: impl FnOnce(&WeightLoader<'_>) -> Result<T>,
     ) -> Result<T> {
         let used = RefCell::new(BTreeSet::new());
-        let loader = WeightLoader::root(Source::Checkpoint(checkpoint), device.clone(), &used);
+        let built = RefCell::new(Vec::new());
+        let loader = WeightLoader::root(
+            Source::Checkpoint(checkpoint),
+            device.clone(),
+            &used,
+            &built,
+        );
         let built = build(&loader)?;
         let used = used.into_inner();
         let unexpected: Vec<String> = checkpoint
@@ -98,6 +166,7 @@ impl<'a> WeightLoader<'a> {
                 format!("{}.{}", self.prefix, name)
             },
             used: self.used,
+            built: self.built,
         }
     }
 
@@ -173,7 +242,8 @@ impl<'a> WeightLoader<'a> {
         shape: [usize; D],
         init: Init,
     ) -> Result<Param<Tensor<D>>> {
-        Ok(Param::from_tensor(self.tensor(name, shape, init)?))
+        let tensor = self.tensor(name, shape, init)?;
+        Ok(self.keyed_param(self.key(name), tensor, ParamLayout::Plain))
     }
 
     /// `Linear(d_in → d_out)` from `weight [d_out, d_in]` (PyTorch layout) and `bias [d_out]`.
@@ -190,7 +260,8 @@ impl<'a> WeightLoader<'a> {
         let mut linear = LinearConfig::new(d_in, d_out)
             .with_bias(false)
             .init(&self.device);
-        linear.weight = Param::from_tensor(weight.transpose());
+        linear.weight =
+            self.keyed_param(self.key("weight"), weight.transpose(), ParamLayout::Transposed);
         linear.bias = bias;
         Ok(linear)
     }
@@ -236,10 +307,15 @@ impl<'a> WeightLoader<'a> {
             Source::Checkpoint(c) => c,
             Source::Init(initializer) => {
                 // Written out like the reference's buffer so the file loads there too.
-                initializer.borrow_mut().record_index(key, shape, expected);
+                initializer.borrow_mut().record_index(key.clone(), shape, expected);
+                self.note(key, ParamLayout::Index(shape.to_vec(), expected.to_vec()));
                 return Ok(());
             }
         };
+        self.note(
+            key.clone(),
+            ParamLayout::Index(shape.to_vec(), expected.to_vec()),
+        );
         let Some(raw) = checkpoint.tensors.get(&key) else {
             return Ok(());
         };

@@ -12,11 +12,13 @@ mod checkpoint;
 mod convert;
 mod init;
 mod loader;
+pub mod swin;
 
 pub use checkpoint::{Checkpoint, CheckpointFormat, RawTensor, TensorValues, REFERENCE_PREFIX};
 pub use convert::{save_safetensors, StorageDtype};
 pub use init::Init;
-pub use loader::WeightLoader;
+pub use loader::{param_id_for, ParamEntry, ParamLayout, WeightLoader};
+pub use swin::{init_encoder, EncoderInit};
 
 use std::path::PathBuf;
 

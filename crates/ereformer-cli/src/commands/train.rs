@@ -1,0 +1,271 @@
+//! `ereformer train`: train the network on MCAP recordings with an event topic and a depth
+//! topic, with the reference's recipe (`ereformer_core::train`).
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use burn::tensor::Device;
+use clap::Args;
+use ereformer_core::model::{Ereformer, EreformerConfig, Preset};
+use ereformer_core::tensors::Representation;
+use ereformer_core::train::{
+    run, Budget, DatasetConfig, Recording, RunEvent, RunOptions, TrainConfig, Trainer,
+    TrainingSet,
+};
+use ereformer_core::weights::{init_encoder, Checkpoint};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::DeviceArg;
+
+/// Train EReFormer on recordings with events and ground-truth depth (e.g. from `simulate`).
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Training recordings (MCAP with an event topic and a sensor_msgs/Image depth topic).
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Validation recordings, run whole with the state carried, on the centre crop.
+    #[arg(long, num_args = 1..)]
+    pub val: Vec<PathBuf>,
+    /// Folder for checkpoints (`step-NNNNNN.safetensors` with sidecars) and `log.jsonl`.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Start from these weights (else fresh weights of --preset).
+    #[arg(long, conflicts_with = "resume")]
+    pub weights: Option<PathBuf>,
+    /// Preset for fresh weights: swin-t, swin-s or tiny.
+    #[arg(long, default_value = "tiny")]
+    pub preset: Preset,
+    /// Seed of the fresh weights.
+    #[arg(long, default_value_t = 0)]
+    pub init_seed: u64,
+    /// Initialise the encoder from a Microsoft Swin checkpoint (`swin_*.pth`, `model.layers.*`).
+    #[arg(long, value_name = "FILE", conflicts_with = "resume")]
+    pub init_encoder: Option<PathBuf>,
+    /// Continue a run from one of its checkpoints, with the same settings.
+    #[arg(long, value_name = "CHECKPOINT")]
+    pub resume: Option<PathBuf>,
+    /// Optimiser steps (one per batch); default: --epochs.
+    #[arg(long, conflicts_with = "epochs")]
+    pub steps: Option<u64>,
+    /// Passes over the training sequences.
+    #[arg(long, default_value_t = 1)]
+    pub epochs: u64,
+    #[arg(long, default_value_t = 2)]
+    pub batch_size: usize,
+    /// Bins per sequence (L), back-propagated through together.
+    #[arg(long, default_value_t = 16)]
+    pub sequence_length: usize,
+    /// Training crop, HxW.
+    #[arg(long, default_value = "224x224", value_parser = parse_size)]
+    pub crop_size: (usize, usize),
+    /// Rescale ratios drawn per sequence.
+    #[arg(long, value_delimiter = ',', default_value = "0.9,1,1.1")]
+    pub scales: Vec<f64>,
+    /// No horizontal flips.
+    #[arg(long)]
+    pub no_flip: bool,
+    /// Peak learning rate of the one-cycle schedule.
+    #[arg(long, default_value_t = 3.2e-5)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0.1)]
+    pub weight_decay: f64,
+    /// Global gradient-norm limit; 0 for none.
+    #[arg(long, default_value_t = 0.1)]
+    pub grad_clip: f64,
+    /// Seeds the sequence order and the augmentations.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Validate every N steps (and at the end).
+    #[arg(long, value_name = "N")]
+    pub val_every: Option<u64>,
+    /// Save a checkpoint every N steps (the last step is always saved).
+    #[arg(long, value_name = "N")]
+    pub checkpoint_every: Option<u64>,
+    #[arg(long)]
+    pub event_topic: Option<String>,
+    #[arg(long)]
+    pub depth_topic: Option<String>,
+    /// Network input: frame (the reference's), voxel:N, histogram, time_surface.
+    #[arg(long, default_value = "frame")]
+    pub representation: Representation,
+    #[arg(long, value_enum, default_value_t = DeviceArg::Cpu)]
+    pub device: DeviceArg,
+    /// Replace existing checkpoints in --out.
+    #[arg(long)]
+    pub force: bool,
+    /// No progress bar.
+    #[arg(short, long)]
+    pub quiet: bool,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("`{s}` is not HxW (e.g. 224x224)"))?;
+    let h = h.trim().parse::<usize>().map_err(|e| format!("height `{h}`: {e}"))?;
+    let w = w.trim().parse::<usize>().map_err(|e| format!("width `{w}`: {e}"))?;
+    if h == 0 || w == 0 {
+        return Err(format!("`{s}`: both sides must be ≥ 1"));
+    }
+    Ok((h, w))
+}
+
+/// The starting weights as a checkpoint, and the configuration they are built with.
+fn starting_point(args: &TrainArgs) -> anyhow::Result<(Checkpoint, EreformerConfig)> {
+    let from_file = args.resume.as_ref().or(args.weights.as_ref());
+    let mut checkpoint = match from_file {
+        Some(path) => Checkpoint::open(path)
+            .with_context(|| format!("loading weights {}", path.display()))?,
+        None => {
+            let config = args
+                .preset
+                .config()
+                .with_in_chans(args.representation.channels());
+            Ereformer::initialize(&config, args.init_seed, &Device::flex())?.1
+        }
+    };
+    if let Some(swin) = &args.init_encoder {
+        let ms = Checkpoint::open(swin)
+            .with_context(|| format!("loading Swin checkpoint {}", swin.display()))?;
+        let report = init_encoder(&mut checkpoint, &ms)
+            .with_context(|| format!("initialising the encoder from {}", swin.display()))?;
+        eprintln!(
+            "encoder: {} tensors from {} ({} unused)",
+            report.loaded.len(),
+            swin.display(),
+            report.unused.len()
+        );
+    }
+    let config = EreformerConfig::resolve(&checkpoint, None, None)?;
+    Ok((checkpoint, config))
+}
+
+pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
+    if args.resume.is_none() && !args.force && args.out.join("log.jsonl").exists() {
+        bail!(
+            "{} already holds a training run (pass --resume CHECKPOINT to continue it, or --force)",
+            args.out.display()
+        );
+    }
+    let device = args.device.device()?.autodiff();
+    let (checkpoint, model_config) = starting_point(&args)?;
+    let model = Ereformer::load(&checkpoint, &model_config, &device)?;
+    let data_config = DatasetConfig {
+        event_topic: args.event_topic.clone(),
+        depth_topic: args.depth_topic.clone(),
+        representation: args.representation,
+        sequence_length: args.sequence_length,
+        crop: args.crop_size,
+        scales: args.scales.clone(),
+        flip: !args.no_flip,
+        ..DatasetConfig::default()
+    };
+    let data = TrainingSet::load(&args.inputs, &data_config).context("loading the training set")?;
+    let val = args
+        .val
+        .iter()
+        .map(|p| Recording::load(p, &data_config))
+        .collect::<Result<Vec<_>, _>>()
+        .context("loading the validation set")?;
+    let config = TrainConfig {
+        data: data_config,
+        batch_size: args.batch_size,
+        budget: match args.steps {
+            Some(n) => Budget::Steps(n),
+            None => Budget::Epochs(args.epochs),
+        },
+        lr: args.lr,
+        weight_decay: args.weight_decay,
+        grad_clip: (args.grad_clip > 0.0).then_some(args.grad_clip),
+        seed: args.seed,
+        ..TrainConfig::default()
+    };
+    let items: usize = data.recordings.iter().map(|r| r.items.len()).sum();
+    let sequences = data.sequences.len();
+    let mut trainer = Trainer::new(model, model_config, config, data)?;
+    if let Some(resume) = &args.resume {
+        trainer
+            .restore(resume)
+            .with_context(|| format!("resuming from {}", resume.display()))?;
+    }
+    if !args.quiet {
+        eprintln!(
+            "training on {} recording(s): {items} items, {sequences} sequences of {}, {} steps ({} per epoch) on {}; from step {}",
+            args.inputs.len(),
+            args.sequence_length,
+            trainer.total_steps(),
+            trainer.steps_per_epoch(),
+            args.device.name(),
+            trainer.steps_done(),
+        );
+    }
+    let cancel = Arc::new(AtomicBool::new(false));
+    {
+        let cancel = cancel.clone();
+        let _ = ctrlc::set_handler(move || cancel.store(true, Ordering::Relaxed));
+    }
+    let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
+        let bar = ProgressBar::new(trainer.total_steps());
+        bar.set_position(trainer.steps_done());
+        bar.set_style(
+            ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg} ETA {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.enable_steady_tick(Duration::from_millis(200));
+        bar
+    });
+    let started = Instant::now();
+    let first = trainer.steps_done();
+    let mut on_event = |event: &RunEvent| match event {
+        RunEvent::Step(s) => {
+            let per_step = started.elapsed().as_secs_f64() / (s.step + 1 - first).max(1) as f64;
+            let msg = format!("loss {:.4} lr {:.2e} {:.2} s/step", s.loss, s.lr, per_step);
+            match &bar {
+                Some(bar) => {
+                    bar.set_position(s.step + 1);
+                    bar.set_message(msg);
+                }
+                None if !args.quiet => eprintln!("step {}: {msg}", s.step + 1),
+                None => {}
+            }
+        }
+        RunEvent::Validation { step, loss, metrics } => {
+            let get = |k: &str| metrics.iter().find(|(n, _)| n == k).map_or(f64::NAN, |(_, v)| *v);
+            let line = format!(
+                "validation at step {step}: loss {loss:.4}, abs_rel {:.4}, δ<1.25 {:.4}",
+                get("abs_rel_diff"),
+                get("threshold_delta_1.25")
+            );
+            match &bar {
+                Some(bar) => bar.println(line),
+                None if !args.quiet => eprintln!("{line}"),
+                None => {}
+            }
+        }
+        RunEvent::Checkpoint(_) => {}
+    };
+    let options = RunOptions {
+        out_dir: args.out.clone(),
+        val_every: args.val_every,
+        checkpoint_every: args.checkpoint_every,
+        force: args.force,
+    };
+    let last = run(&mut trainer, &val, &options, &mut on_event, &cancel);
+    if let Some(bar) = &bar {
+        bar.finish_and_clear();
+    }
+    let last = last?;
+    if let Some(path) = last {
+        eprintln!(
+            "wrote {} after {} steps ({:.1} s)",
+            path.display(),
+            trainer.steps_done(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(())
+}

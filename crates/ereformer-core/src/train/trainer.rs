@@ -1,0 +1,317 @@
+//! The training loop: one [`Trainer::step`] is one optimiser step over a batch of sequences.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor, TensorData};
+use ndarray::Array2;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::dataset::{epoch_order, mix, Augmentation, Recording, SequenceRef, TrainingSet};
+use super::loss::SequenceLossBuilder;
+use super::schedule::OneCycle;
+use super::{Budget, TrainConfig, TrainError};
+use crate::eval::{EmptyMask, EvalConfig, Evaluator, Metrics, Units};
+use crate::model::{Ereformer, EreformerConfig, RecurrentState};
+
+/// What one step did.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct StepStats {
+    /// The step just taken (0-based).
+    pub step: u64,
+    pub epoch: u64,
+    pub lr: f64,
+    pub loss: f64,
+    pub scale_invariant: f64,
+    pub gradient: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+/// Validation metrics and the loss on the validation recordings.
+#[derive(Debug, Clone)]
+pub struct Validation {
+    pub metrics: Metrics,
+    pub loss: f64,
+}
+
+/// A network being trained, its optimiser and where it is in the schedule.
+pub struct Trainer {
+    pub(super) model: Ereformer,
+    pub(super) model_config: EreformerConfig,
+    pub(super) optim: ModuleOptimizer,
+    pub(super) config: TrainConfig,
+    pub(super) data: TrainingSet,
+    pub(super) device: Device,
+    pub(super) step: u64,
+    schedule: OneCycle,
+}
+
+impl Trainer {
+    /// `model` must live on an autodiff device (`Device::flex().autodiff()`, …).
+    pub fn new(
+        model: Ereformer,
+        model_config: EreformerConfig,
+        config: TrainConfig,
+        data: TrainingSet,
+    ) -> Result<Self, TrainError> {
+        let device = model.head.norm.gamma.val().device();
+        if !device.is_autodiff() {
+            return Err(TrainError::Config(
+                "the network must be on an autodiff device to train".into(),
+            ));
+        }
+        if config.batch_size == 0 {
+            return Err(TrainError::Config("the batch size must be ≥ 1".into()));
+        }
+        let channels = config.data.representation.channels();
+        if channels != model_config.in_chans {
+            return Err(TrainError::Config(format!(
+                "representation `{}` has {channels} channels but the network takes {}",
+                config.data.representation, model_config.in_chans
+            )));
+        }
+        let per_epoch = data.sequences.len() / config.batch_size;
+        if per_epoch == 0 {
+            return Err(TrainError::Config(format!(
+                "the training set has {} sequence(s) of {} items; a batch needs {}",
+                data.sequences.len(),
+                config.data.sequence_length,
+                config.batch_size
+            )));
+        }
+        let total = match config.budget {
+            Budget::Steps(n) => n,
+            Budget::Epochs(e) => e * per_epoch as u64,
+        };
+        if total == 0 {
+            return Err(TrainError::Config("nothing to train: 0 steps".into()));
+        }
+        let optim = AdamWConfig::new()
+            .with_beta_1(config.beta1 as f32)
+            .with_beta_2(config.beta2 as f32)
+            .with_epsilon(config.epsilon as f32)
+            .with_weight_decay(config.weight_decay as f32)
+            .with_amsgrad(config.amsgrad)
+            .init();
+        Ok(Self {
+            model,
+            model_config,
+            optim,
+            schedule: OneCycle::new(config.lr, total),
+            config,
+            data,
+            device,
+            step: 0,
+        })
+    }
+
+    pub fn model(&self) -> &Ereformer {
+        &self.model
+    }
+
+    pub fn model_config(&self) -> &EreformerConfig {
+        &self.model_config
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// Steps taken so far.
+    pub fn steps_done(&self) -> u64 {
+        self.step
+    }
+
+    pub fn total_steps(&self) -> u64 {
+        self.schedule.total_steps
+    }
+
+    pub fn steps_per_epoch(&self) -> u64 {
+        (self.data.sequences.len() / self.config.batch_size) as u64
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.step >= self.total_steps()
+    }
+
+    /// The sequences and augmentations of step `step`: a function of the seed and the step
+    /// alone, which is the whole random state a resumed run needs.
+    fn picks(&self, step: u64) -> Vec<(SequenceRef, Augmentation)> {
+        let per_epoch = self.steps_per_epoch();
+        let (epoch, k) = (step / per_epoch, (step % per_epoch) as usize);
+        let order = epoch_order(self.data.sequences.len(), self.config.seed, epoch);
+        let b = self.config.batch_size;
+        (0..b)
+            .map(|j| {
+                let seq = self.data.sequences[order[k * b + j]];
+                let mut rng = ChaCha8Rng::seed_from_u64(mix(self.config.seed, step, j as u64));
+                (seq, self.data.augmentation(seq, &mut rng))
+            })
+            .collect()
+    }
+
+    /// One optimiser step: forward through the L steps of a batch with the state reset before
+    /// the first and carried through the rest, one backward, clipping, AdamW.
+    pub fn step(&mut self) -> Result<StepStats, TrainError> {
+        let step = self.step;
+        let batch = self.data.batch(&self.picks(step));
+        let shape4 = |c: usize| [batch.batch, c, batch.height, batch.width];
+        // The resized position embeddings depend on the parameters: rebuilt every step so
+        // that their gradients reach `pos_embed_i`.
+        let res = self.model.resolution(batch.height, batch.width);
+        let mut state = RecurrentState::default();
+        let mut loss = SequenceLossBuilder::default();
+        for s in batch.steps {
+            let x = Tensor::<4>::from_data(
+                TensorData::new(s.input, shape4(batch.channels)),
+                &self.device,
+            );
+            let y = Tensor::<4>::from_data(TensorData::new(s.target, shape4(1)), &self.device);
+            let (pred, next) = self.model.forward(x, &state, &res, None);
+            state = next;
+            loss.add(pred, y, &self.config.loss);
+        }
+        let loss = loss
+            .finish(&self.config.loss)
+            .ok_or_else(|| TrainError::Config("a sequence needs at least one step".into()))?;
+        let value = scalar(&loss.total);
+        if !value.is_finite() {
+            return Err(TrainError::NonFinite { step, value });
+        }
+        let mut grads = GradientsParams::from_grads(loss.total.backward(), &self.model);
+        let grad_norm = clip_global_norm(&self.model, &mut grads, self.config.grad_clip);
+        let lr = self.schedule.lr(step);
+        self.model = self.optim.step(lr, self.model.clone(), grads);
+        self.step += 1;
+        Ok(StepStats {
+            step,
+            epoch: step / self.steps_per_epoch(),
+            lr,
+            loss: value,
+            scale_invariant: scalar(&loss.scale_invariant),
+            gradient: scalar(&loss.gradient),
+            grad_norm,
+        })
+    }
+
+    /// Runs the network over each recording from start to end with the state carried (as at
+    /// test time), on the centre crop of the training size, and scores it with the reference's
+    /// metrics (frames without pixels in a group are left out of that group).
+    pub fn validate(&self, recordings: &[Recording]) -> Result<Validation, TrainError> {
+        let model = self.model.valid();
+        let (ch, cw) = self.config.data.crop;
+        let channels = self.config.data.representation.channels();
+        let norm = self.config.data.normalization;
+        let res = model.resolution(ch, cw);
+        let mut evaluator = Evaluator::new(EvalConfig {
+            clip_distance: norm.clip_distance,
+            reg_factor: norm.reg_factor,
+            units: Units::Normalized,
+            empty_mask: EmptyMask::Skip,
+            ..EvalConfig::default()
+        });
+        let mut loss_sum = 0.0;
+        let mut frames = 0usize;
+        for rec in recordings {
+            let (h, w) = rec.size;
+            if h < ch || w < cw {
+                return Err(TrainError::Data {
+                    path: rec.path.clone(),
+                    reason: format!("the {ch}x{cw} crop does not fit the {h}x{w} sensor"),
+                });
+            }
+            let (r0, c0) = ((h - ch) / 2, (w - cw) / 2);
+            let device = model.head.norm.gamma.val().device();
+            let mut state = RecurrentState::default();
+            for item in &rec.items {
+                let input: Vec<f32> = item
+                    .input
+                    .slice(ndarray::s![.., r0..r0 + ch, c0..c0 + cw])
+                    .iter()
+                    .copied()
+                    .collect();
+                let target = Array2::from_shape_fn((ch, cw), |(i, j)| {
+                    norm.to_normalized(item.depth_m[[r0 + i, c0 + j]])
+                });
+                let x = Tensor::<4>::from_data(TensorData::new(input, [1, channels, ch, cw]), &device);
+                let (pred, next) = model.forward(x, &state, &res, None);
+                state = next;
+                let y = Tensor::<4>::from_data(
+                    TensorData::new(target.iter().copied().collect::<Vec<_>>(), [1, 1, ch, cw]),
+                    &device,
+                );
+                let mut step_loss = SequenceLossBuilder::default();
+                step_loss.add(pred.clone(), y, &self.config.loss);
+                if let Some(l) = step_loss.finish(&self.config.loss) {
+                    loss_sum += scalar(&l.total);
+                    frames += 1;
+                }
+                let values = pred.into_data().convert::<f32>().into_vec::<f32>().map_err(|e| {
+                    TrainError::Config(format!("reading the prediction back: {e:?}"))
+                })?;
+                let pred = Array2::from_shape_vec((ch, cw), values)
+                    .map_err(|e| TrainError::Config(e.to_string()))?;
+                evaluator.add_frame(pred.view(), target.view())?;
+            }
+        }
+        Ok(Validation {
+            metrics: evaluator.finish(),
+            loss: loss_sum / frames.max(1) as f64,
+        })
+    }
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    t.clone()
+        .into_data()
+        .convert::<f32>()
+        .into_vec::<f32>()
+        .ok()
+        .and_then(|v| v.first().copied())
+        .map_or(f64::NAN, f64::from)
+}
+
+/// PyTorch's `clip_grad_norm_(params, max_norm)`: one norm over every gradient, and every
+/// gradient scaled by `max_norm / (norm + 1e-6)` when that is below 1 (burn's own clipping
+/// works per parameter). Returns the norm before clipping.
+fn clip_global_norm(model: &Ereformer, grads: &mut GradientsParams, max_norm: Option<f64>) -> f64 {
+    // Summed on the device and read back once, not once per parameter.
+    struct SumSquares<'a> {
+        grads: &'a GradientsParams,
+        total: Option<Tensor<1>>,
+    }
+    impl ModuleVisitor for SumSquares<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                let s = g.square().sum();
+                self.total = Some(match self.total.take() {
+                    Some(t) => t + s,
+                    None => s,
+                });
+            }
+        }
+    }
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        factor: f64,
+    }
+    impl ModuleMapper for Scale<'_> {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            if let Some(g) = self.grads.remove::<D>(param.id) {
+                self.grads.register(param.id, g.mul_scalar(self.factor));
+            }
+            param
+        }
+    }
+    let mut sum = SumSquares { grads, total: None };
+    model.visit(&mut sum);
+    let norm = sum.total.as_ref().map_or(0.0, scalar).sqrt();
+    if let Some(max) = max_norm {
+        let factor = max / (norm + 1e-6);
+        if factor < 1.0 {
+            model.clone().map(&mut Scale { grads, factor });
+        }
+    }
+    norm
+}

@@ -1,0 +1,186 @@
+//! Training: pairing bins with depth stamps, a loss that falls on a fixed sequence, exact
+//! resumption, and the Microsoft Swin encoder round trip.
+
+mod common;
+
+use burn::tensor::Device;
+use common::{golden, write_raw_safetensors, TrainingMcap};
+use ereformer_core::model::{Ereformer, Preset};
+use ereformer_core::train::{Budget, DatasetConfig, Recording, TrainConfig, Trainer, TrainingSet};
+use ereformer_core::weights::swin::to_microsoft;
+use ereformer_core::weights::{init_encoder, Checkpoint, TensorValues};
+
+fn small_mcap(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
+    let path = dir.join("train.mcap");
+    TrainingMcap {
+        frames,
+        height: 32,
+        width: 48,
+        t0_ns: 1_600_000_000_000_000_000,
+        period_ns: 50_000_000,
+    }
+    .write(&path);
+    path
+}
+
+fn data_config(l: usize) -> DatasetConfig {
+    DatasetConfig {
+        sequence_length: l,
+        crop: (32, 48),
+        scales: vec![1.0],
+        flip: false,
+        ..DatasetConfig::default()
+    }
+}
+
+#[test]
+fn each_bin_holds_the_events_since_the_previous_depth_stamp() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = TrainingMcap {
+        frames: 6,
+        height: 32,
+        width: 48,
+        t0_ns: 1_600_000_000_000_000_000,
+        period_ns: 50_000_000,
+    };
+    let path = dir.path().join("pairs.mcap");
+    spec.write(&path);
+    let rec = Recording::load(&path, &data_config(2)).unwrap();
+    assert_eq!(rec.size, (32, 48));
+    // The first depth map opens the first interval and is not an item.
+    assert_eq!(rec.items.len(), 5);
+    for (j, item) in rec.items.iter().enumerate() {
+        let k = j + 1;
+        assert_eq!(item.stamp_ns, spec.stamp_ns(k));
+        let expected = spec.depth(k);
+        assert!(item
+            .depth_m
+            .iter()
+            .zip(expected.iter())
+            .all(|(a, b)| a == b || (a.is_nan() && b.is_nan())));
+        // Interval k has k + 1 events, all in column k, rows 0..k+1: the frame is white
+        // everywhere else.
+        let (_, h, w) = item.input.dim();
+        let marked: Vec<(usize, usize)> = (0..h)
+            .flat_map(|y| (0..w).map(move |x| (y, x)))
+            .filter(|&(y, x)| (0..3).any(|c| item.input[[c, y, x]] < 1.0))
+            .collect();
+        assert_eq!(marked.len(), k + 1, "item {j}");
+        assert!(marked.iter().all(|&(y, x)| x == k && y <= k));
+    }
+}
+
+fn tiny_trainer(path: &std::path::Path, steps: u64, lr: f64, l: usize) -> Trainer {
+    let device = Device::flex().autodiff();
+    let config = Preset::Tiny.config();
+    let (_, checkpoint) = Ereformer::initialize(&config, 3, &Device::flex()).unwrap();
+    let model = Ereformer::load(&checkpoint, &config, &device).unwrap();
+    let data = TrainingSet::load(&[path.to_owned()], &data_config(l)).unwrap();
+    let train = TrainConfig {
+        data: data_config(l),
+        batch_size: 1,
+        budget: Budget::Steps(steps),
+        lr,
+        weight_decay: 0.0,
+        ..TrainConfig::default()
+    };
+    Trainer::new(model, config, train, data).unwrap()
+}
+
+#[test]
+fn twenty_steps_on_one_sequence_lower_the_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = small_mcap(dir.path(), 4);
+    // One sequence of 3 steps, seen 20 times.
+    let mut trainer = tiny_trainer(&path, 20, 3e-3, 3);
+    let losses: Vec<f64> = (0..20).map(|_| trainer.step().unwrap().loss).collect();
+    let first = losses[0];
+    let last = losses[17..].iter().sum::<f64>() / 3.0;
+    assert!(
+        last < 0.7 * first,
+        "loss did not drop by 30 %: {losses:?}"
+    );
+}
+
+fn weights_of(trainer: &Trainer) -> std::collections::BTreeMap<String, Vec<f32>> {
+    trainer
+        .model()
+        .export()
+        .unwrap()
+        .into_iter()
+        .filter_map(|(k, t)| match t.values {
+            TensorValues::F32(v) => Some((k, v)),
+            TensorValues::I64(_) => None,
+        })
+        .collect()
+}
+
+#[test]
+fn resuming_continues_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = small_mcap(dir.path(), 5);
+    let mut straight = tiny_trainer(&path, 4, 1e-3, 2);
+    for _ in 0..4 {
+        straight.step().unwrap();
+    }
+    let mut first = tiny_trainer(&path, 4, 1e-3, 2);
+    first.step().unwrap();
+    first.step().unwrap();
+    let ckpt = dir.path().join("step-000002.safetensors");
+    first.save(&ckpt, false).unwrap();
+    // Saving again without force is refused.
+    assert!(first.save(&ckpt, false).is_err());
+
+    let device = Device::flex().autodiff();
+    let checkpoint = Checkpoint::open(&ckpt).unwrap();
+    let config = ereformer_core::model::EreformerConfig::resolve(&checkpoint, None, None).unwrap();
+    let model = Ereformer::load(&checkpoint, &config, &device).unwrap();
+    let data = TrainingSet::load(&[path.clone()], &data_config(2)).unwrap();
+    let mut resumed = Trainer::new(model, config, first.config().clone(), data).unwrap();
+    resumed.restore(&ckpt).unwrap();
+    assert_eq!(resumed.steps_done(), 2);
+    resumed.step().unwrap();
+    resumed.step().unwrap();
+    let (a, b) = (weights_of(&straight), weights_of(&resumed));
+    assert_eq!(a.len(), b.len());
+    for (key, va) in &a {
+        let diff = common::max_abs_diff(va, &b[key]);
+        assert!(diff <= 1e-6, "{key}: {diff}");
+    }
+    // A different total is a different schedule: refused.
+    let mut other = tiny_trainer(&path, 5, 1e-3, 2);
+    assert!(other.restore(&ckpt).unwrap_err().to_string().contains("total steps"));
+}
+
+#[test]
+fn microsoft_swin_layout_round_trip() {
+    let golden = Checkpoint::open(golden("tiny.pth.tar")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let ms_path = dir.path().join("swin_tiny_ms.safetensors");
+    // Microsoft nests its weights under `model`.
+    let ms: std::collections::BTreeMap<_, _> = to_microsoft(&golden.tensors)
+        .unwrap()
+        .into_iter()
+        .map(|(k, v)| (format!("model.{k}"), v))
+        .collect();
+    assert!(ms.contains_key("model.layers.0.downsample.reduction.weight"));
+    assert!(ms.contains_key("model.patch_embed.proj.weight"));
+    write_raw_safetensors(&ms_path, &ms);
+
+    let config = Preset::Tiny.config();
+    let (_, mut fresh) = Ereformer::initialize(&config, 11, &Device::flex()).unwrap();
+    let swin = Checkpoint::open(&ms_path).unwrap();
+    let report = init_encoder(&mut fresh, &swin).unwrap();
+    assert!(!report.loaded.is_empty());
+    for (key, t) in &golden.tensors {
+        let is_stage_norm = key.starts_with("SwinTransformer.norm");
+        if key.starts_with("SwinTransformer.") && !is_stage_norm {
+            assert_eq!(&fresh.tensors[key], t, "{key}");
+        } else if key.starts_with("GRViT_0.qkv_input") {
+            // Nothing outside the encoder comes from the Swin checkpoint.
+            assert_ne!(&fresh.tensors[key], t, "{key}");
+        }
+    }
+    // The initialised network still loads.
+    Ereformer::load(&fresh, &config, &Device::flex()).unwrap();
+}
