@@ -336,9 +336,9 @@ impl Ereformer {
         struct Collect(HashMap<ParamId, (Vec<usize>, Vec<f32>)>);
         impl ModuleVisitor for Collect {
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                let data = param.val().into_data();
-                let shape = data.shape.to_vec();
-                if let Ok(values) = data.convert::<f32>().into_vec::<f32>() {
+                let tensor = param.val();
+                let shape = tensor.dims().to_vec();
+                if let Ok(values) = tensor.into_data().convert::<f32>().into_vec::<f32>() {
                     self.0.insert(param.id, (shape, values));
                 }
             }

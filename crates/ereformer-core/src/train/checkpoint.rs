@@ -67,7 +67,7 @@ impl Trainer {
     pub fn save(&self, weights: &Path, force: bool) -> Result<(), TrainError> {
         let (optim_path, state_path) = sidecars(weights);
         let optim = self.optim.into_bytes().map_err(|e| err(&optim_path, format!("{e:?}")))?;
-        crate::atomic::write_file(&optim_path, &optim, force).map_err(|e| err(&optim_path, e))?;
+        crate::atomic::write_file(&optim_path, &optim[..], force).map_err(|e| err(&optim_path, e))?;
         let state = self.state();
         let json = serde_json::to_vec_pretty(&state).map_err(|e| err(&state_path, e))?;
         crate::atomic::write_file(&state_path, &json, force).map_err(|e| err(&state_path, e))?;

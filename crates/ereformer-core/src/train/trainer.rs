@@ -310,7 +310,8 @@ fn clip_global_norm(model: &Ereformer, grads: &mut GradientsParams, max_norm: Op
     if let Some(max) = max_norm {
         let factor = max / (norm + 1e-6);
         if factor < 1.0 {
-            model.clone().map(&mut Scale { grads, factor });
+            // Only the gradients change; the mapped copy of the network is dropped.
+            let _ = model.clone().map(&mut Scale { grads, factor });
         }
     }
     norm
