@@ -338,7 +338,7 @@ impl Ereformer {
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
                 let tensor = param.val();
                 let shape = tensor.dims().to_vec();
-                if let Ok(values) = tensor.into_data().convert::<f32>().into_vec::<f32>() {
+                if let Ok(values) = tensor.into_data().convert::<f32>().try_into_vec::<f32>() {
                     self.0.insert(param.id, (shape, values));
                 }
             }

@@ -247,7 +247,7 @@ impl Trainer {
                     loss_sum += scalar(&l.total);
                     frames += 1;
                 }
-                let values = pred.into_data().convert::<f32>().into_vec::<f32>().map_err(|e| {
+                let values = pred.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
                     TrainError::Config(format!("reading the prediction back: {e:?}"))
                 })?;
                 let pred = Array2::from_shape_vec((ch, cw), values)
@@ -266,7 +266,7 @@ fn scalar(t: &Tensor<1>) -> f64 {
     t.clone()
         .into_data()
         .convert::<f32>()
-        .into_vec::<f32>()
+        .try_into_vec::<f32>()
         .ok()
         .and_then(|v| v.first().copied())
         .map_or(f64::NAN, f64::from)
