@@ -20,4 +20,5 @@ pub mod output;
 pub mod pipeline;
 pub mod sim;
 pub mod tensors;
+pub mod train;
 pub mod weights;

@@ -8,6 +8,7 @@ pub mod info;
 pub mod init;
 pub mod predict;
 pub mod simulate;
+pub mod train;
 
 use std::path::{Path, PathBuf};
 
