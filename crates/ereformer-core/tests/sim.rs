@@ -103,7 +103,8 @@ fn events_look_like_a_sensor_and_readers_accept_them() {
         }
 
         // The evaluator's depth scan finds MVSEC's topic at the 50 ms stamps; the ground
-        // truth scores perfectly against itself.
+        // truth scores perfectly against itself (up to the f32 round trip through the
+        // normalised log depth the evaluator works in).
         let depth = scan_depth_topic(&path, None).unwrap();
         assert_eq!(depth.topic, "/davis/left/depth_image_raw");
         let base = config.recording.start_time_ns;
@@ -113,7 +114,7 @@ fn events_look_like_a_sensor_and_readers_accept_them() {
             .unwrap();
         assert_eq!(e.paired, 7);
         let abs_rel = e.metrics.all.get(Metric::AbsRelDiff);
-        assert!(abs_rel < 1e-6, "{:?}", e.metrics);
+        assert!(abs_rel < 1e-4, "{:?}", e.metrics);
     }
 }
 

@@ -184,7 +184,7 @@ mod tests {
     }
 
     fn scalar(t: Tensor<1>) -> f64 {
-        t.into_data().to_vec::<f32>().unwrap()[0] as f64
+        t.into_data().try_to_vec::<f32>().unwrap()[0] as f64
     }
 
     #[test]
