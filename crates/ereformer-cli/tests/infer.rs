@@ -371,3 +371,439 @@ fn ctrl_c_leaves_a_complete_output_of_the_bins_done() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+// ---------------------------------------------------------------------------------------------
+// Batches: several recordings, or windows of one, in one network batch
+
+const CROP: &str = "100..164,120..216";
+
+/// `(log_time, depth metres)` of every depth message of an MCAP output.
+fn depth_maps(path: &Path, topic: &str) -> Vec<(u64, Vec<f32>)> {
+    mcap_depth_messages(path, topic)
+        .into_iter()
+        .map(|(t, _, data)| {
+            let img = decode_cdr(&data).unwrap();
+            (t, img.depth_metres().unwrap().iter().copied().collect())
+        })
+        .collect()
+}
+
+/// Largest relative difference (depth is exp of the network output, so 1e-5 there is a few
+/// 1e-5 here).
+fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() / x.abs().max(1e-6))
+        .fold(0.0, f32::max)
+}
+
+fn assert_same_maps(batched: &[(u64, Vec<f32>)], alone: &[(u64, Vec<f32>)], what: &str) {
+    assert_eq!(batched.len(), alone.len(), "{what}: frame count");
+    assert!(!alone.is_empty(), "{what}: frames");
+    for (k, (b, a)) in batched.iter().zip(alone).enumerate() {
+        assert_eq!(b.0, a.0, "{what}: stamp of frame {k}");
+        let d = max_rel_diff(&a.1, &b.1);
+        assert!(d < 1e-4, "{what}: frame {k} differs by {d} (relative)");
+    }
+}
+
+#[test]
+fn a_batch_of_recordings_equals_separate_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = weights(dir.path(), 3);
+    // Two DAVIS346 recordings of different lengths (the second is 0.2 s: it ends first and
+    // drops out of the batch) and a Prophesee VGA one, all cropped to 64×96.
+    let inputs = [
+        "davis346_dvs_ros1.mcap",
+        "davis346_libcaer_cmp_ros1.mcap",
+        "evt3_vga_cdr.mcap",
+    ];
+    let out = dir.path().join("batch");
+    let summary: serde_json::Value = serde_json::from_str(&run_ok(
+        ereformer()
+            .arg("infer")
+            .args(inputs.iter().map(|i| fixture(i)))
+            .arg("--weights")
+            .arg(&w)
+            .args([
+                "--crop",
+                CROP,
+                "--end",
+                "0.3",
+                "--format",
+                "mcap",
+                "--preview",
+            ])
+            .args(["--json", "-q", "-o"])
+            .arg(&out),
+    ))
+    .unwrap();
+    assert_eq!(summary["batch"], 3, "{summary}");
+    let bins: Vec<u64> = summary["streams"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["bins"].as_u64().unwrap())
+        .collect();
+    assert_eq!(bins[0], 6, "{summary}");
+    assert!(bins[1] < bins[0], "different lengths: {bins:?}");
+    assert_eq!(summary["bins"].as_u64().unwrap(), bins.iter().sum::<u64>());
+    assert_eq!(
+        summary["steps"].as_u64().unwrap(),
+        *bins.iter().max().unwrap()
+    );
+    for (k, input) in inputs.iter().enumerate() {
+        let stem = input.trim_end_matches(".mcap");
+        let batched = out.join(format!("{stem}.mcap"));
+        assert_eq!(
+            summary["streams"][k]["output"].as_str().unwrap(),
+            batched.to_str().unwrap()
+        );
+        let alone = dir.path().join(format!("{stem}-alone.mcap"));
+        let single = infer(dir.path(), input, 3, &["--preview"], &alone);
+        assert_eq!(single["bins"].as_u64().unwrap(), bins[k], "{input}");
+        for key in ["events", "resets", "dropped_out_of_sensor", "dropped_other"] {
+            assert_eq!(single[key], summary["streams"][k][key], "{input}: {key}");
+        }
+        // The topic comes from each input: /dvs/depth for the DAVIS files, else /depth.
+        let topic = single_topic(&alone);
+        assert_same_maps(
+            &depth_maps(&batched, &topic),
+            &depth_maps(&alone, &topic),
+            input,
+        );
+        assert_eq!(
+            mcap_depth_messages(&batched, &format!("{topic}/preview")).len(),
+            bins[k] as usize,
+            "{input}: previews"
+        );
+    }
+}
+
+/// The depth topic of an output (the one not ending in /preview).
+fn single_topic(path: &Path) -> String {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    summary
+        .channels
+        .values()
+        .map(|c| c.topic.clone())
+        .find(|t| !t.ends_with("/preview"))
+        .unwrap()
+}
+
+#[test]
+fn batch_windows_equal_start_end_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = weights(dir.path(), 3);
+    let out = dir.path().join("windows");
+    let summary: serde_json::Value = serde_json::from_str(&run_ok(
+        ereformer()
+            .arg("infer")
+            .arg(fixture("davis346_dvs_ros1.mcap"))
+            .arg("--weights")
+            .arg(&w)
+            .args([
+                "--crop", CROP, "--end", "0.3", "--batch", "3", "--format", "npy",
+            ])
+            .args(["--units", "normalized"])
+            .args(["--json", "-q", "-o"])
+            .arg(&out),
+    ))
+    .unwrap();
+    let streams = summary["streams"].as_array().unwrap();
+    assert_eq!(streams.len(), 3, "{summary}");
+    let windows: Vec<(i64, i64)> = streams
+        .iter()
+        .map(|s| {
+            (
+                s["start_us"].as_i64().unwrap(),
+                s["end_us"].as_i64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        windows,
+        [(0, 100_000), (100_000, 200_000), (200_000, 300_000)],
+        "equal, contiguous, whole bins"
+    );
+    for (k, (start, end)) in windows.iter().enumerate() {
+        assert_eq!(streams[k]["bins"], 2, "{summary}");
+        let batched = out.join(format!("davis346_dvs_ros1_w{k:03}"));
+        let alone = dir.path().join(format!("alone{k}"));
+        run_ok(
+            ereformer()
+                .arg("infer")
+                .arg(fixture("davis346_dvs_ros1.mcap"))
+                .arg("--weights")
+                .arg(&w)
+                .args([
+                    "--crop",
+                    CROP,
+                    "--format",
+                    "npy",
+                    "--units",
+                    "normalized",
+                    "-q",
+                ])
+                .args([
+                    "--start",
+                    &format!("{start}us"),
+                    "--end",
+                    &format!("{end}us"),
+                ])
+                .arg("-o")
+                .arg(&alone),
+        );
+        assert_eq!(
+            std::fs::read(batched.join("timestamps.txt")).unwrap(),
+            std::fs::read(alone.join("timestamps.txt")).unwrap(),
+            "window {k}: stamps"
+        );
+        for i in 0..2 {
+            let name = format!("{i:010}.npy");
+            let read = |p: PathBuf| -> Vec<f32> {
+                let a: ndarray::Array2<f32> = ndarray_npy::read_npy(p).unwrap();
+                a.iter().copied().collect()
+            };
+            // The network's own output: the batch and the lone run agree to 1e-5.
+            let (b, a) = (read(batched.join(&name)), read(alone.join(&name)));
+            let d = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max);
+            assert!(d < 1e-5, "window {k} frame {i}: {d}");
+        }
+    }
+}
+
+#[test]
+fn different_sensor_sizes_in_a_batch_are_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mixed");
+    let err = run_err(
+        ereformer()
+            .arg("infer")
+            .arg(fixture("davis346_dvs_ros1.mcap"))
+            .arg(fixture("evt3_vga_cdr.mcap"))
+            .arg("--weights")
+            .arg(weights(dir.path(), 3))
+            .args(["--end", "0.1", "-o"])
+            .arg(&out),
+    );
+    assert!(
+        err.contains("davis346_dvs_ros1.mcap")
+            && err.contains("evt3_vga_cdr.mcap")
+            && err.contains("[3, 260, 346]")
+            && err.contains("[3, 480, 640]")
+            && err.contains("--crop"),
+        "{err}"
+    );
+    assert!(!out.exists(), "no output folder left behind");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Ground truth in side-by-side previews
+
+use common::synthetic::SyntheticRecording;
+
+fn read_png(path: &Path) -> (usize, usize, Vec<u8>) {
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgb);
+    buf.truncate(info.buffer_size());
+    (info.width as usize, info.height as usize, buf)
+}
+
+/// Pixels `[x0, x1)` of an RGB image: (non-black, grey 128, total).
+fn panel_counts(img: &(usize, usize, Vec<u8>), x0: usize, x1: usize) -> (usize, usize, usize) {
+    let (w, h, data) = img;
+    let (mut lit, mut grey) = (0, 0);
+    for y in 0..*h {
+        for x in x0..x1 {
+            let p = &data[(y * w + x) * 3..(y * w + x) * 3 + 3];
+            if p != [0, 0, 0] {
+                lit += 1;
+            }
+            if p == [128, 128, 128] {
+                grey += 1;
+            }
+        }
+    }
+    (lit, grey, (x1 - x0) * h)
+}
+
+fn synthetic(dir: &Path, name: &str, rec: &SyntheticRecording) -> PathBuf {
+    let path = dir.join(name);
+    rec.write(&path);
+    path
+}
+
+fn infer_synthetic(dir: &Path, input: &Path, extra: &[&str], output: &Path) -> serde_json::Value {
+    serde_json::from_str(&run_ok(
+        ereformer()
+            .arg("infer")
+            .arg(input)
+            .arg("--weights")
+            .arg(weights(dir, 3))
+            .args(["--side-by-side", "--json", "-q", "-o"])
+            .arg(output)
+            .args(extra),
+    ))
+    .unwrap()
+}
+
+#[test]
+fn side_by_side_previews_show_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    // 96×64, 0.5 s of events, depth maps at the ends of the 50 ms bins except 200 and 250 ms.
+    let rec = SyntheticRecording {
+        depth_gap_ms: Some((200, 300)),
+        ..SyntheticRecording::default()
+    };
+    let input = synthetic(dir.path(), "synthetic.mcap", &rec);
+    let out = dir.path().join("previews");
+    let summary = infer_synthetic(dir.path(), &input, &["--format", "preview"], &out);
+    assert_eq!(summary["bins"], 10, "{summary}");
+    let gt = &summary["ground_truth"];
+    assert_eq!(gt["topic"], "/davis/left/depth_image_raw", "{summary}");
+    assert_eq!(
+        (gt["maps"].as_u64(), gt["paired"].as_u64()),
+        (Some(8), Some(8))
+    );
+    for i in 0..10u64 {
+        let img = read_png(&out.join(format!("{i:010}.png")));
+        assert_eq!(
+            (img.0, img.1),
+            (3 * 96, 64),
+            "events | depth | ground truth"
+        );
+        let (lit, grey, total) = panel_counts(&img, 192, 288);
+        if i == 3 || i == 4 {
+            // No map within 10 ms of 200 / 250 ms: black, marked NO GT.
+            assert!(
+                grey > 20 && lit == grey,
+                "frame {i}: {lit} lit, {grey} grey"
+            );
+        } else {
+            // Every pixel but the no-depth column is coloured.
+            assert_eq!(lit, total - 64, "frame {i}: ground truth panel");
+        }
+    }
+    // The ground truth panel is the map through the same colour map, cropped as the input.
+    let cropped = dir.path().join("cropped");
+    infer_synthetic(
+        dir.path(),
+        &input,
+        &[
+            "--format",
+            "preview",
+            "--crop",
+            "8..40,16..64",
+            "--end",
+            "0.1",
+        ],
+        &cropped,
+    );
+    let img = read_png(&cropped.join("0000000000.png"));
+    assert_eq!((img.0, img.1), (3 * 48, 32));
+    let map = rec.depth_map(0);
+    let expected = ndarray::Array2::from_shape_fn((32, 48), |(y, x)| map[(y + 8) * 96 + x + 16]);
+    let style = ereformer_core::output::PreviewStyle::default();
+    let panel = ereformer_core::output::preview::colorize_depth(expected.view(), &style);
+    for y in 0..32 {
+        for x in 0..48 {
+            let at = (y * img.0 + 96 + x) * 3;
+            assert_eq!(&img.2[at..at + 3], &panel.pixel(x, y)[..], "({x}, {y})");
+        }
+    }
+
+    // The MCAP preview topic gets the same three panels.
+    let mcap_out = dir.path().join("gt.mcap");
+    infer_synthetic(
+        dir.path(),
+        &input,
+        &["--preview", "--end", "0.1"],
+        &mcap_out,
+    );
+    let previews = mcap_depth_messages(&mcap_out, "/davis/left/depth/preview");
+    assert_eq!(previews.len(), 2);
+    let img = decode_cdr(&previews[0].2).unwrap();
+    assert_eq!(
+        (img.width, img.height, img.encoding.as_ref()),
+        (288, 64, "rgb8")
+    );
+    let third = (img.width as usize, img.height as usize, img.data.to_vec());
+    assert_eq!(panel_counts(&third, 192, 288).0, 96 * 64 - 64);
+}
+
+#[test]
+fn ground_truth_from_a_separate_file_or_none() {
+    let dir = tempfile::tempdir().unwrap();
+    let both = synthetic(dir.path(), "both.mcap", &SyntheticRecording::default());
+    let events_only = synthetic(
+        dir.path(),
+        "events.mcap",
+        &SyntheticRecording {
+            depth: false,
+            ..SyntheticRecording::default()
+        },
+    );
+    let depth_only = synthetic(
+        dir.path(),
+        "depth.mcap",
+        &SyntheticRecording {
+            events: false,
+            depth_topic: "/gt/depth".into(),
+            depth_encoding: "16UC1",
+            ..SyntheticRecording::default()
+        },
+    );
+    let args = ["--format", "preview", "--end", "0.15"];
+    let together = dir.path().join("together");
+    infer_synthetic(dir.path(), &both, &args, &together);
+    let apart = dir.path().join("apart");
+    let summary = infer_synthetic(
+        dir.path(),
+        &events_only,
+        &[&args[..], &["--ground-truth", depth_only.to_str().unwrap()]].concat(),
+        &apart,
+    );
+    assert_eq!(summary["ground_truth"]["topic"], "/gt/depth", "{summary}");
+    for i in 0..3 {
+        let name = format!("{i:010}.png");
+        let (a, b) = (
+            read_png(&together.join(&name)),
+            read_png(&apart.join(&name)),
+        );
+        assert_eq!((a.0, b.0), (288, 288));
+        // 16UC1 millimetres round to 1 mm: the colours agree but for rounding.
+        let (la, _, _) = panel_counts(&a, 192, 288);
+        let (lb, _, _) = panel_counts(&b, 192, 288);
+        assert_eq!(la, lb, "{name}");
+        let near = a.2.iter().zip(&b.2).all(|(x, y)| x.abs_diff(*y) <= 1);
+        assert!(near, "{name}: same panels");
+    }
+    // Without a depth topic anywhere: events | depth only, and no ground-truth summary.
+    let plain = dir.path().join("plain");
+    let summary = infer_synthetic(dir.path(), &events_only, &args, &plain);
+    assert!(summary["ground_truth"].is_null(), "{summary}");
+    assert_eq!(read_png(&plain.join("0000000000.png")).0, 192);
+    // An explicit ground-truth file without a depth topic is an error.
+    let err = run_err(
+        ereformer()
+            .arg("infer")
+            .arg(&events_only)
+            .arg("--weights")
+            .arg(weights(dir.path(), 3))
+            .args(["--side-by-side", "--format", "preview", "--ground-truth"])
+            .arg(&events_only)
+            .arg("-o")
+            .arg(dir.path().join("never")),
+    );
+    assert!(err.contains("no sensor_msgs/Image topic"), "{err}");
+}

@@ -6,7 +6,7 @@ mod common;
 use burn::tensor::{Device, Tensor, TensorData};
 use common::{golden, max_abs_diff, read_safetensors};
 use ereformer_core::engine::{
-    tensor_to_array4, Engine, EngineConfig, EngineError, LoadOptions, SizeChangePolicy,
+    tensor_to_array4, BackendPath, Engine, EngineConfig, EngineError, LoadOptions, SizeChangePolicy,
 };
 use ereformer_core::model::{Ereformer, Preset};
 use ereformer_core::weights::{save_safetensors, Checkpoint, StorageDtype, WeightsError};
@@ -64,6 +64,89 @@ fn batch_elements_keep_their_own_states() {
         let n = da.len();
         assert!(max_abs_diff(&both[..n], &da) < 1e-5);
         assert!(max_abs_diff(&both[n..], &db) < 1e-5);
+    }
+}
+
+fn engine_on(path: BackendPath) -> Engine {
+    tiny_engine().with_settings(EngineConfig {
+        backend_path: path,
+        ..EngineConfig::default()
+    })
+}
+
+#[test]
+fn resetting_one_element_leaves_the_others_states_untouched() {
+    let inputs: Vec<Tensor<4>> = (0..3)
+        .map(|k| golden_input(&format!("step{k}.input")))
+        .collect();
+    for path in [BackendPath::Native, BackendPath::Burn] {
+        let mut batched = engine_on(path);
+        let mut single_a = engine_on(path);
+        let mut single_b = engine_on(path);
+        // Two steps of (a, b) batched; then element 0 starts again while element 1 goes on.
+        for k in 0..2 {
+            let (a, b) = (inputs[k].clone(), inputs[2 - k].clone());
+            single_a.step(a.clone()).unwrap();
+            single_b.step(b.clone()).unwrap();
+            batched.step(Tensor::cat(vec![a, b], 0)).unwrap();
+        }
+        batched.reset_element(0).unwrap();
+        single_a.reset();
+        let (a, b) = (inputs[1].clone(), inputs[0].clone());
+        let da = values(single_a.step(a.clone()).unwrap());
+        let db = values(single_b.step(b.clone()).unwrap());
+        let both = values(batched.step(Tensor::cat(vec![a.clone(), b], 0)).unwrap());
+        let n = da.len();
+        assert!(
+            max_abs_diff(&both[..n], &da) < 1e-5,
+            "{path:?}: reset element"
+        );
+        assert!(
+            max_abs_diff(&both[n..], &db) < 1e-5,
+            "{path:?}: untouched element"
+        );
+        // The reset element now equals a fresh engine's first step on the same input.
+        let fresh = values(engine_on(path).step(a).unwrap());
+        assert!(
+            max_abs_diff(&both[..n], &fresh) < 1e-5,
+            "{path:?}: fresh state"
+        );
+        assert!(batched.reset_element(2).is_err(), "out of the batch");
+    }
+}
+
+#[test]
+fn retained_elements_go_on_with_their_own_states() {
+    let inputs: Vec<Tensor<4>> = (0..3)
+        .map(|k| golden_input(&format!("step{k}.input")))
+        .collect();
+    for path in [BackendPath::Native, BackendPath::Burn] {
+        let mut batched = engine_on(path);
+        let mut singles: Vec<Engine> = (0..3).map(|_| engine_on(path)).collect();
+        let element = |e: usize, k: usize| inputs[(e + k) % 3].clone();
+        for k in 0..2 {
+            for (e, single) in singles.iter_mut().enumerate() {
+                single.step(element(e, k)).unwrap();
+            }
+            let all = Tensor::cat((0..3).map(|e| element(e, k)).collect(), 0);
+            batched.step(all).unwrap();
+        }
+        // Element 1 ends; 2 and 0 go on, in that order.
+        batched.retain_elements(&[2, 0]).unwrap();
+        assert_eq!(batched.state_size(), Some((2, 48, 80)));
+        let both = values(
+            batched
+                .step(Tensor::cat(vec![element(2, 2), element(0, 2)], 0))
+                .unwrap(),
+        );
+        let d2 = values(singles[2].step(element(2, 2)).unwrap());
+        let d0 = values(singles[0].step(element(0, 2)).unwrap());
+        let n = d0.len();
+        assert!(max_abs_diff(&both[..n], &d2) < 1e-5, "{path:?}: element 2");
+        assert!(max_abs_diff(&both[n..], &d0) < 1e-5, "{path:?}: element 0");
+        assert!(batched.retain_elements(&[5]).is_err());
+        batched.retain_elements(&[]).unwrap();
+        assert_eq!(batched.state_size(), None, "keeping none is a reset");
     }
 }
 

@@ -191,6 +191,11 @@ impl From<PipelineError> for CoreError {
             PipelineError::Output(e) => e.into(),
             e @ PipelineError::NoSensorSize { .. } => CoreError::class("EventsError", e),
             e @ PipelineError::Channels { .. } => CoreError::class("EngineError", e),
+            PipelineError::Eval(e) => e.into(),
+            e @ (PipelineError::Shapes { .. } | PipelineError::GroundTruthSize { .. }) => {
+                CoreError::class("TensorsError", e)
+            }
+            e @ PipelineError::Batch(_) => CoreError::class("EngineError", e),
         }
     }
 }

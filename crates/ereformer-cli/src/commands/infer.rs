@@ -11,7 +11,9 @@ use clap::{Args, ValueEnum};
 use ereformer_core::binning::BinningMode;
 use ereformer_core::depth::DepthNormalization;
 use ereformer_core::output::{DepthUnits, OutputConfig, OutputFormat};
-use ereformer_core::pipeline::{self, InferConfig, Offset, Progress};
+use ereformer_core::pipeline::{
+    self, GroundTruthOptions, InferConfig, Offset, Progress, StreamSpec,
+};
 use ereformer_core::tensors::{Crop, Representation, TensorOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -40,15 +42,28 @@ pub enum UnitsArg {
 }
 
 /// Estimate depth from an event recording, one map per time bin, the recurrent state carried.
+///
+/// Several recordings (or `--batch N` windows of one) run together as one batch of the
+/// network, each with its own recurrent state and its own output, identical to what it would
+/// get alone; `-o` is then a folder holding `<input stem>.mcap` (or `<input stem>/` folders),
+/// `<stem>_w000...` for windows.
 #[derive(Debug, Args)]
+#[command(after_long_help = BATCH_HELP)]
 pub struct InferArgs {
-    /// Event recording (MCAP; ROS 1 or ROS 2 event messages).
-    pub input: PathBuf,
+    /// Event recordings (MCAP; ROS 1 or ROS 2 event messages); several run as one batch.
+    #[arg(required = true, num_args = 1..)]
+    pub inputs: Vec<PathBuf>,
     #[command(flatten)]
     pub weights: WeightsArgs,
-    /// Output: an .mcap file, or a folder for npy / png16 / preview.
+    /// Output: an .mcap file, or a folder for npy / png16 / preview; with several inputs or
+    /// --batch N, a folder holding one output per recording or window.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Split each recording into N contiguous time windows of equal length (whole bins) run
+    /// as independent streams in one batch; each window starts with a fresh state, so its
+    /// first bins differ from a run through the whole recording (see below).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub batch: usize,
     /// Output format [default: mcap for a path ending in .mcap, else npy].
     #[arg(long, value_enum)]
     pub format: Option<FormatArg>,
@@ -98,9 +113,22 @@ pub struct InferArgs {
     /// MCAP: also write a colour-mapped rgb8 preview topic.
     #[arg(long)]
     pub preview: bool,
-    /// Preview folder: events | depth panels side by side.
+    /// Previews (preview folder, or MCAP with --preview): events | depth | ground truth panels
+    /// side by side; ground truth from a depth image topic of the recording or --ground-truth.
     #[arg(long)]
     pub side_by_side: bool,
+    /// File with the ground-truth depth topic for the side-by-side previews (a
+    /// sensor_msgs/Image 32FC1 or 16UC1 topic, as MVSEC's /davis/left/depth_image_raw); once
+    /// per input, in the same order [default: the recording itself, when it has one].
+    #[arg(long, value_name = "FILE", requires = "side_by_side")]
+    pub ground_truth: Vec<PathBuf>,
+    /// The ground-truth topic [default: the only depth image topic, else MVSEC's].
+    #[arg(long, value_name = "TOPIC", requires = "side_by_side")]
+    pub ground_truth_topic: Option<String>,
+    /// Largest gap between a bin's stamp and its ground-truth map's, ms; farther, the panel is
+    /// black and marked NO GT.
+    #[arg(long, value_name = "MS", default_value_t = 10.0)]
+    pub ground_truth_tolerance_ms: f64,
     /// Skip damaged chunks (counted and reported) instead of stopping.
     #[arg(long)]
     pub lenient: bool,
@@ -117,6 +145,27 @@ pub struct InferArgs {
     #[arg(short, long)]
     pub verbose: bool,
 }
+
+const BATCH_HELP: &str = "\
+Batches:
+  ereformer infer a.mcap b.mcap c.mcap -w W -o OUTDIR     one stream per recording
+  ereformer infer long.mcap --batch 4 -w W -o OUTDIR      four windows of one recording
+
+  The streams of a batch step together through the network, each batch element with its own
+  recurrent state (a reset, after a gap in the events, resets only its own element). A
+  recording that ends drops out and the others go on at a smaller batch. The tensors of all
+  streams must have the same size (use --crop / --resize for different sensors). Window k of
+  --batch N gives exactly what `--start S_k --end E_k` gives alone (the JSON summary lists
+  each window's start_us / end_us): it starts from a fresh state, so its first bins, until
+  the state has built up, differ from the same bins of a run through the whole recording.
+
+  Throughput: on a 2-core CPU batching does not make the network faster: the CPU kernels
+  already keep both cores busy for one input. Measured here (ms of network time per bin at
+  B = 1 / 2 / 4, best of several runs): tiny preset at 64x96: 21.5 / 20.5 / 19.8; tiny at
+  224x224: 125 / 123 / 130; swin-t at 224x224: 800 / 741 / 818, all within the run-to-run
+  noise. Three recordings in one call took about 9% less wall time than three calls, the
+  weights being loaded once. Batching is meant for GPUs (--device wgpu), where one small
+  input leaves most of the device idle; it was not measured there.";
 
 fn parse_range(s: &str) -> Result<(usize, usize), String> {
     let (a, b) = s
@@ -190,6 +239,63 @@ pub fn parse_offset(s: &str) -> Result<Offset, String> {
     })
 }
 
+/// The outputs of the streams of a batch: `OUTDIR/<stem>[_wNNN][.mcap]`.
+fn batch_specs(
+    args: &InferArgs,
+    config: &InferConfig,
+    format: OutputFormat,
+) -> anyhow::Result<Vec<StreamSpec>> {
+    if args.batch == 0 {
+        bail!("--batch must be at least 1");
+    }
+    if !args.ground_truth.is_empty() && args.ground_truth.len() != args.inputs.len() {
+        bail!(
+            "--ground-truth given {} times for {} inputs: give it once per input, in the same order",
+            args.ground_truth.len(),
+            args.inputs.len()
+        );
+    }
+    let single = args.inputs.len() == 1 && args.batch == 1;
+    let mut specs = Vec::new();
+    for (i, input) in args.inputs.iter().enumerate() {
+        let windows = if args.batch > 1 {
+            pipeline::split_windows(input, config, args.batch)
+                .with_context(|| format!("splitting {} into windows", input.display()))?
+                .into_iter()
+                .map(|(s, e)| (Some(s), Some(e)))
+                .collect()
+        } else {
+            vec![(config.start, config.end)]
+        };
+        let stem = input
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| format!("input{i}"));
+        for (k, (start, end)) in windows.into_iter().enumerate() {
+            let output = if single {
+                args.output.clone()
+            } else {
+                let mut name = stem.clone();
+                if args.batch > 1 {
+                    name.push_str(&format!("_w{k:03}"));
+                }
+                if format == OutputFormat::Mcap {
+                    name.push_str(".mcap");
+                }
+                args.output.join(name)
+            };
+            specs.push(StreamSpec {
+                input: input.clone(),
+                output,
+                start,
+                end,
+                ground_truth: args.ground_truth.get(i).cloned(),
+            });
+        }
+    }
+    Ok(specs)
+}
+
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let format = match args.format {
         Some(FormatArg::Mcap) => OutputFormat::Mcap,
@@ -215,6 +321,9 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     }
     if !(args.bin_ms > 0.0) {
         bail!("--bin-ms must be positive");
+    }
+    if !(args.ground_truth_tolerance_ms >= 0.0) {
+        bail!("--ground-truth-tolerance-ms must be non-negative");
     }
     let mut output = OutputConfig::new(&args.output, format);
     output.units = units;
@@ -247,6 +356,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         ..DepthNormalization::default()
     };
     config.max_bins = args.max_bins;
+    config.ground_truth = GroundTruthOptions {
+        file: None,
+        topic: args.ground_truth_topic.clone(),
+        tolerance_ns: (args.ground_truth_tolerance_ms * 1e6).round() as u64,
+    };
+    let specs = batch_specs(&args, &config, format)?;
+    let batched = specs.len() > 1;
 
     let mut engine = args.weights.load_engine()?;
     if args.verbose {
@@ -255,7 +371,31 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             engine.config(),
             args.weights.device.name()
         );
+        for s in &specs {
+            eprintln!(
+                "stream: {} [{:?}, {:?}) µs → {}",
+                s.input.display(),
+                s.start.map(|o| o.us),
+                s.end.map(|o| o.us),
+                s.output.display()
+            );
+        }
     }
+
+    // Several streams write into a folder; it is removed again if the job fails while empty.
+    let created_dir = if batched && !args.output.exists() {
+        std::fs::create_dir_all(&args.output)
+            .with_context(|| format!("creating {}", args.output.display()))?;
+        true
+    } else {
+        if batched && !args.output.is_dir() {
+            bail!(
+                "{} is not a folder: several streams write one output each into a folder",
+                args.output.display()
+            );
+        }
+        false
+    };
 
     // Ctrl-C stops after the current bin; the output is then finished with the bins so far.
     let cancel = Arc::new(AtomicBool::new(false));
@@ -263,10 +403,6 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         let cancel = cancel.clone();
         let _ = ctrlc::set_handler(move || cancel.store(true, Ordering::Relaxed));
     }
-    let bin_us = match config.binning {
-        BinningMode::Duration { us } => Some(us),
-        _ => None,
-    };
     let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
         let bar = ProgressBar::new(0);
         bar.set_style(
@@ -287,40 +423,92 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             bar.set_position(p.elapsed_us.max(0) as u64);
             let secs = started.elapsed().as_secs_f64().max(1e-9);
             bar.set_message(format!(
-                "{} bins, {:.1} bins/s, {:.0} kev/s, {:.0} ms/step",
+                "{}{} bins, {:.1} bins/s, {:.0} kev/s, {:.0} ms/step",
+                if batched {
+                    format!("batch {}: ", p.batch)
+                } else {
+                    String::new()
+                },
                 p.bins,
                 p.bins as f64 / secs,
                 p.events as f64 / secs / 1e3,
                 p.last_step_ms
             ));
         }
-        let _ = bin_us;
     };
-    let result = pipeline::run(&args.input, &mut engine, &config, &mut on_progress, &cancel);
+    let result = pipeline::run_batch(&specs, &mut engine, &config, &mut on_progress, &cancel);
     if let Some(bar) = &bar {
         bar.finish_and_clear();
     }
-    let summary = result.with_context(|| format!("ereformer infer {}", args.input.display()))?;
+    let summary = match result {
+        Ok(s) => s,
+        Err(e) => {
+            if created_dir {
+                let _ = std::fs::remove_dir(&args.output);
+            }
+            let what = specs
+                .iter()
+                .map(|s| s.input.display().to_string())
+                .collect::<Vec<_>>();
+            let what = if batched && args.inputs.len() == 1 {
+                format!("{} --batch {}", what[0], args.batch)
+            } else {
+                args.inputs
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            };
+            return Err(anyhow::Error::new(e).context(format!("ereformer infer {what}")));
+        }
+    };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
+        if batched {
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        } else {
+            println!("{}", serde_json::to_string_pretty(&summary.streams[0])?);
+        }
     }
     if !args.quiet {
-        for w in &summary.warnings {
-            eprintln!("warning: {w}");
+        for s in &summary.streams {
+            for w in &s.warnings {
+                eprintln!("warning: {}: {w}", s.input.display());
+            }
+            eprintln!(
+                "{}{} bins → {} | {} events, {} dropped outside the sensor, {} outside the window, {} resets | step {:.1} ms mean, {:.1} ms p95 | {:.1} s",
+                if s.interrupted { "interrupted: " } else { "" },
+                s.bins,
+                s.output.display(),
+                s.events,
+                s.dropped_out_of_sensor,
+                s.dropped_other,
+                s.resets,
+                s.step_ms_mean,
+                s.step_ms_p95,
+                s.wall_s
+            );
+            if let Some(gt) = &s.ground_truth {
+                eprintln!(
+                    "  ground truth: {} on {}: {} of {} bins paired ({} maps)",
+                    gt.topic,
+                    gt.file.display(),
+                    gt.paired,
+                    s.bins,
+                    gt.maps
+                );
+            }
         }
-        eprintln!(
-            "{}{} bins → {} | {} events, {} dropped outside the sensor, {} outside the window, {} resets | step {:.1} ms mean, {:.1} ms p95 | {:.1} s",
-            if summary.interrupted { "interrupted: " } else { "" },
-            summary.bins,
-            summary.output.display(),
-            summary.events,
-            summary.dropped_out_of_sensor,
-            summary.dropped_other,
-            summary.resets,
-            summary.step_ms_mean,
-            summary.step_ms_p95,
-            summary.wall_s
-        );
+        if batched {
+            eprintln!(
+                "batch of {}: {} steps, {} bins | {:.1} ms per step, {:.1} bins/s network, {:.1} bins/s overall",
+                summary.batch,
+                summary.steps,
+                summary.bins,
+                summary.step_ms_mean,
+                summary.network_bins_per_s,
+                summary.bins_per_s
+            );
+        }
     }
     if summary.interrupted {
         std::process::exit(130);

@@ -169,6 +169,15 @@ impl<I> Binner<I> {
         self.stats
     }
 
+    /// The event source (to read its own statistics during or after a run).
+    pub fn source(&self) -> &I {
+        &self.src
+    }
+
+    pub fn source_mut(&mut self) -> &mut I {
+        &mut self.src
+    }
+
     fn open_bin(&mut self, k: u64, start: i64, end: i64) -> OpenBin {
         let gap_reset = self.reset_for_t.is_some_and(|t| start <= t && t < end);
         if gap_reset {

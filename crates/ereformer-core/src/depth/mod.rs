@@ -140,6 +140,9 @@ pub struct DepthFrame {
     pub events: Option<Array3<f32>>,
     /// Optional ground-truth depth in metres `[H, W]`, for preview panels.
     pub ground_truth_m: Option<Array2<f32>>,
+    /// A ground-truth panel is wanted but no ground-truth map lies near this frame's stamp:
+    /// side-by-side previews show a black panel marked "NO GT" in its place.
+    pub ground_truth_absent: bool,
 }
 
 impl DepthFrame {
@@ -152,6 +155,7 @@ impl DepthFrame {
             normalized: None,
             events: None,
             ground_truth_m: None,
+            ground_truth_absent: false,
         }
     }
 

@@ -178,6 +178,108 @@ impl Engine {
         self.steps = 0;
     }
 
+    /// Forgets the recurrent state of batch element `i` only: its next step starts from zeros,
+    /// as after [`Engine::reset`], while the other elements keep theirs (independent streams
+    /// batched together, one of which starts again). Before the first step there is nothing to
+    /// forget.
+    pub fn reset_element(&mut self, i: usize) -> Result<(), EngineError> {
+        let Some((b, h, w)) = self.state_size else {
+            return Ok(());
+        };
+        if i >= b {
+            return Err(EngineError::State(format!(
+                "element {i} of a batch of {b} cannot be reset"
+            )));
+        }
+        let mut rows = self.state_rows()?;
+        for s in rows.iter_mut() {
+            let n = s.len() / b;
+            s[i * n..(i + 1) * n].fill(0.0);
+        }
+        self.set_state_rows(rows, (b, h, w));
+        Ok(())
+    }
+
+    /// Keeps the recurrent states of the batch elements `keep` (in that order) and drops the
+    /// others: the next step takes `keep.len()` inputs, the `k`-th continuing the stream of
+    /// element `keep[k]` (a stream of a batch that has ended drops out). An empty `keep` is a
+    /// [`Engine::reset`].
+    pub fn retain_elements(&mut self, keep: &[usize]) -> Result<(), EngineError> {
+        let Some((b, h, w)) = self.state_size else {
+            return Ok(());
+        };
+        if let Some(&bad) = keep.iter().find(|&&i| i >= b) {
+            return Err(EngineError::State(format!(
+                "element {bad} of a batch of {b} cannot be kept"
+            )));
+        }
+        if keep.is_empty() {
+            self.reset();
+            return Ok(());
+        }
+        if keep.iter().copied().eq(0..b) {
+            return Ok(());
+        }
+        let rows = self.state_rows()?;
+        let kept = rows.map(|s| {
+            let n = s.len() / b;
+            keep.iter()
+                .flat_map(|&i| s[i * n..(i + 1) * n].iter().copied())
+                .collect()
+        });
+        self.set_state_rows(kept, (keep.len(), h, w));
+        Ok(())
+    }
+
+    /// The carried state as four host buffers `[B, N_i, C_i]` (zeros where none is carried).
+    fn state_rows(&mut self) -> Result<[Vec<f32>; 4], EngineError> {
+        match &mut self.carried {
+            Carried::Native(state) => Ok(std::mem::take(&mut state.states)),
+            Carried::Burn(state) => {
+                let states = state
+                    .states
+                    .as_ref()
+                    .ok_or_else(|| EngineError::State("no state carried".into()))?;
+                let mut out: [Vec<f32>; 4] = Default::default();
+                for (i, s) in states.iter().enumerate() {
+                    out[i] = s
+                        .to_data()
+                        .convert::<f32>()
+                        .try_into_vec::<f32>()
+                        .map_err(|e| EngineError::State(format!("cannot read state {i}: {e:?}")))?;
+                }
+                Ok(out)
+            }
+        }
+    }
+
+    /// Stores host buffers taken by [`Engine::state_rows`] (possibly edited) back where the
+    /// state lives.
+    fn set_state_rows(&mut self, rows: [Vec<f32>; 4], size: (usize, usize, usize)) {
+        let (b, h, w) = size;
+        let carried = match &self.carried {
+            Carried::Native(_) => Carried::Native(CpuState {
+                batch: b,
+                size: (h, w),
+                states: rows,
+            }),
+            Carried::Burn(_) => {
+                let grids = crate::model::grid::scale_grids(h, w);
+                let mut rows = rows.into_iter();
+                let states = std::array::from_fn(|i| {
+                    let shape = [b, grids[i].tokens(), self.config.width(i)];
+                    let values = rows.next().unwrap_or_default();
+                    Tensor::<3>::from_data(TensorData::new(values, shape), &self.device)
+                });
+                Carried::Burn(RecurrentState {
+                    states: Some(states),
+                })
+            }
+        };
+        self.set_carried(carried);
+        self.state_size = Some(size);
+    }
+
     /// The carried state (to fork or checkpoint a stream).
     pub fn state(&self) -> &RecurrentState {
         match &self.carried {

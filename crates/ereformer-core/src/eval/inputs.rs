@@ -317,17 +317,18 @@ pub fn scan_depth_topic(path: &Path, topic: Option<&str>) -> Result<DepthTopic, 
         Some(t) => t.to_owned(),
         None if found.len() == 1 => found.keys().next().cloned().unwrap_or_default(),
         None if found.contains_key(MVSEC_DEPTH_TOPIC) => MVSEC_DEPTH_TOPIC.to_owned(),
+        None if found.is_empty() => {
+            return Err(EvalError::NoDepthTopic {
+                path: path.to_owned(),
+            })
+        }
         None => {
             return Err(EvalError::Topic {
                 path: path.to_owned(),
-                reason: if found.is_empty() {
-                    "no sensor_msgs/Image topic with a 32FC1/16UC1 depth encoding".to_owned()
-                } else {
-                    format!(
-                        "several depth topics, choose one: {}",
-                        found.keys().cloned().collect::<Vec<_>>().join(", ")
-                    )
-                },
+                reason: format!(
+                    "several depth topics, choose one: {}",
+                    found.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
             })
         }
     };
@@ -342,27 +343,110 @@ pub fn scan_depth_topic(path: &Path, topic: Option<&str>) -> Result<DepthTopic, 
     })
 }
 
+/// Stamps sorted for nearest-stamp look-ups ([`pair_by_stamp`], ground-truth panels of `infer`).
+#[derive(Debug, Clone, Default)]
+pub struct StampIndex {
+    sorted: Vec<(u64, usize)>,
+}
+
+impl StampIndex {
+    /// Indexes `stamps` (any order); [`Self::nearest`] answers positions in `stamps`.
+    pub fn new(stamps: &[u64]) -> Self {
+        let mut sorted: Vec<(u64, usize)> = stamps.iter().copied().zip(0..).collect();
+        sorted.sort();
+        Self { sorted }
+    }
+
+    pub fn len(&self) -> usize {
+        self.sorted.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sorted.is_empty()
+    }
+
+    /// The position of the stamp nearest `s`, if within `tolerance_ns`; ties go to the
+    /// earlier stamp.
+    pub fn nearest(&self, s: u64, tolerance_ns: u64) -> Option<usize> {
+        let at = self.sorted.partition_point(|&(t, _)| t < s);
+        let candidates = [at.checked_sub(1), Some(at)];
+        let &(t, j) = candidates
+            .into_iter()
+            .flatten()
+            .filter_map(|k| self.sorted.get(k))
+            .min_by_key(|(t, _)| t.abs_diff(s))?;
+        (t.abs_diff(s) <= tolerance_ns).then_some(j)
+    }
+}
+
 /// For each prediction (by index), the target whose stamp is nearest, if within
 /// `tolerance_ns`; ties go to the earlier target. Stamps may come in any order.
 pub fn pair_by_stamp(pred: &[u64], target: &[u64], tolerance_ns: u64) -> Vec<(usize, usize)> {
-    let mut sorted: Vec<(u64, usize)> = target.iter().copied().zip(0..).collect();
-    sorted.sort();
-    let mut pairs = Vec::new();
-    for (i, &s) in pred.iter().enumerate() {
-        let at = sorted.partition_point(|&(t, _)| t < s);
-        let candidates = [at.checked_sub(1), Some(at)];
-        let best = candidates
-            .into_iter()
-            .flatten()
-            .filter_map(|k| sorted.get(k))
-            .min_by_key(|(t, _)| t.abs_diff(s));
-        if let Some(&(t, j)) = best {
-            if t.abs_diff(s) <= tolerance_ns {
-                pairs.push((i, j));
+    let index = StampIndex::new(target);
+    pred.iter()
+        .enumerate()
+        .filter_map(|(i, &s)| Some((i, index.nearest(s, tolerance_ns)?)))
+        .collect()
+}
+
+/// The depth maps (metres) of one image topic of an MCAP file, by position in stream order
+/// (the positions of [`DepthTopic::stamps_ns`]), streamed front to back: asking for an earlier
+/// position than the last restarts the stream, which costs time, not memory. The last map is
+/// kept, so asking for it again is free.
+pub struct DepthTopicReader {
+    path: PathBuf,
+    topic: String,
+    stream: McapStream,
+    /// Messages of the topic read so far.
+    at: usize,
+    cached: Option<(usize, Array2<f32>)>,
+}
+
+impl DepthTopicReader {
+    pub fn open(path: &Path, topic: &str) -> Result<Self, EvalError> {
+        Ok(Self {
+            path: path.to_owned(),
+            topic: topic.to_owned(),
+            stream: McapStream::open(path)?,
+            at: 0,
+            cached: None,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn topic(&self) -> &str {
+        &self.topic
+    }
+
+    /// The map at position `j` of the topic.
+    pub fn get(&mut self, j: usize) -> Result<&Array2<f32>, EvalError> {
+        if self.cached.as_ref().is_none_or(|(k, _)| *k != j) {
+            if j < self.at {
+                self.stream = McapStream::open(&self.path)?;
+                self.at = 0;
             }
+            let topic = self.topic.clone();
+            let want = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == topic;
+            let depth = loop {
+                let msg = self.stream.next(&want)?.ok_or_else(|| EvalError::Mcap {
+                    path: self.path.clone(),
+                    reason: "file changed while reading".into(),
+                })?;
+                self.at += 1;
+                if self.at - 1 == j {
+                    break depth_of(&self.path, &msg)?;
+                }
+            };
+            self.cached = Some((j, depth));
+        }
+        match &self.cached {
+            Some((_, depth)) => Ok(depth),
+            None => unreachable!("just cached"),
         }
     }
-    pairs
 }
 
 /// Options of [`evaluate_mcaps`].
@@ -423,54 +507,17 @@ pub fn evaluate_mcaps(
         ..config
     });
     // Targets needed, in the order the predictions need them; when a target is needed again
-    // after a later one (unordered stamps) the stream restarts, which costs time, not memory.
-    let mut pred_stream = McapStream::open(pred_path)?;
-    let mut target_stream = McapStream::open(target_path)?;
-    let (mut pred_at, mut target_at) = (0usize, 0usize);
-    let mut cached: Option<(usize, Array2<f32>)> = None;
-    let pred_topic = pred.topic.clone();
-    let target_topic = target.topic.clone();
-    let want_pred = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == pred_topic;
-    let want_target = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == target_topic;
+    // after a later one (unordered stamps) its stream restarts, which costs time, not memory.
+    let mut pred_maps = DepthTopicReader::open(pred_path, &pred.topic)?;
+    let mut target_maps = DepthTopicReader::open(target_path, &target.topic)?;
     for &(i, j) in &pairs {
-        let pred_depth = loop {
-            let msg = pred_stream
-                .next(&want_pred)?
-                .ok_or_else(|| EvalError::Mcap {
-                    path: pred_path.to_owned(),
-                    reason: "file changed while reading".into(),
-                })?;
-            pred_at += 1;
-            if pred_at - 1 == i {
-                break depth_of(pred_path, &msg)?;
-            }
-        };
-        if cached.as_ref().is_none_or(|(k, _)| *k != j) {
-            if j < target_at {
-                target_stream = McapStream::open(target_path)?;
-                target_at = 0;
-            }
-            let depth = loop {
-                let msg = target_stream
-                    .next(&want_target)?
-                    .ok_or_else(|| EvalError::Mcap {
-                        path: target_path.to_owned(),
-                        reason: "file changed while reading".into(),
-                    })?;
-                target_at += 1;
-                if target_at - 1 == j {
-                    break depth_of(target_path, &msg)?;
-                }
-            };
-            cached = Some((j, depth));
-        }
-        if let Some((_, target_depth)) = &cached {
-            ev.add_frame(pred_depth.view(), target_depth.view())
-                .map_err(|e| EvalError::Mcap {
-                    path: pred_path.to_owned(),
-                    reason: format!("prediction {i} against target {j}: {e}"),
-                })?;
-        }
+        let pred_depth = pred_maps.get(i)?;
+        let target_depth = target_maps.get(j)?;
+        ev.add_frame(pred_depth.view(), target_depth.view())
+            .map_err(|e| EvalError::Mcap {
+                path: pred_path.to_owned(),
+                reason: format!("prediction {i} against target {j}: {e}"),
+            })?;
     }
     Ok(McapEvaluation {
         metrics: ev.finish(),

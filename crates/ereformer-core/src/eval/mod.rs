@@ -135,6 +135,8 @@ pub enum EvalError {
     },
     #[error("{path}: {reason}")]
     Topic { path: PathBuf, reason: String },
+    #[error("{path}: no sensor_msgs/Image topic with a 32FC1/16UC1 depth encoding")]
+    NoDepthTopic { path: PathBuf },
     #[error("no prediction lies within {tolerance_ms} ms of a target stamp ({pred_count} predictions, {target_count} targets)")]
     NoPairs {
         tolerance_ms: f64,

@@ -115,6 +115,16 @@ impl OutputConfig {
         self.units.unwrap_or(self.format.default_units())
     }
 
+    /// Whether the output holds colour previews (a preview folder, or MCAP with
+    /// [`Self::preview`]), where side-by-side panels appear.
+    pub fn shows_previews(&self) -> bool {
+        match self.format {
+            OutputFormat::Preview => true,
+            OutputFormat::Mcap => self.preview,
+            OutputFormat::Npy | OutputFormat::Png16 => false,
+        }
+    }
+
     pub fn preview_topic(&self) -> String {
         self.preview_topic
             .clone()

@@ -199,8 +199,61 @@ pub fn compose(frame: &DepthFrame, style: &PreviewStyle, side: bool) -> RgbImage
     panels.push(depth);
     if let Some(g) = &frame.ground_truth_m {
         panels.push(colorize_depth(g.view(), style));
+    } else if frame.ground_truth_absent {
+        let (h, w) = frame.dims();
+        panels.push(absent_panel(w, h));
     }
     side_by_side(&panels)
+}
+
+/// 5×7 glyphs of the few letters [`absent_panel`] writes, one row per byte (bit 4 = left).
+const GLYPHS: [(char, [u8; 7]); 4] = [
+    ('N', [0x11, 0x19, 0x15, 0x13, 0x11, 0x11, 0x11]),
+    ('O', [0x0e, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0e]),
+    ('G', [0x0e, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0f]),
+    ('T', [0x1f, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04]),
+];
+
+/// Grey text in 5×7 glyphs scaled by `scale`, its top left corner at `(x0, y0)`; clipped to the
+/// image, unknown characters are spaces.
+fn draw_text(img: &mut RgbImage, text: &str, x0: usize, y0: usize, scale: usize, rgb: [u8; 3]) {
+    for (k, ch) in text.chars().enumerate() {
+        let Some((_, rows)) = GLYPHS.iter().find(|(c, _)| *c == ch) else {
+            continue;
+        };
+        for (r, bits) in rows.iter().enumerate() {
+            for c in 0..5 {
+                if bits & (0x10 >> c) == 0 {
+                    continue;
+                }
+                for dy in 0..scale {
+                    for dx in 0..scale {
+                        let x = x0 + (k * 6 + c) * scale + dx;
+                        let y = y0 + r * scale + dy;
+                        if x < img.width && y < img.height {
+                            let i = (y * img.width + x) * 3;
+                            img.data[i..i + 3].copy_from_slice(&rgb);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The ground-truth panel of a frame without ground truth near it: black (as pixels without
+/// depth are), marked "NO GT" in grey at its centre, so a missing map is not mistaken for a map
+/// without valid pixels.
+pub fn absent_panel(width: usize, height: usize) -> RgbImage {
+    let mut img = RgbImage::new(width, height);
+    const TEXT: &str = "NO GT";
+    let cells = TEXT.len() * 6 - 1;
+    let scale = (width / (cells + 4)).min(height / 11).clamp(1, 8);
+    let (tw, th) = (cells * scale, 7 * scale);
+    let x0 = width.saturating_sub(tw) / 2;
+    let y0 = height.saturating_sub(th) / 2;
+    draw_text(&mut img, TEXT, x0, y0, scale, [128, 128, 128]);
+    img
 }
 
 /// Writes an 8-bit RGB PNG (no time chunk, so identical images give identical files).
@@ -289,6 +342,39 @@ mod tests {
         let lum = |p: [u8; 3]| p.iter().map(|&c| c as u32).sum::<u32>();
         assert!(lum(img.pixel(0, 0)) > lum(img.pixel(1, 0)));
         assert_eq!(img.pixel(2, 0), [0, 0, 0]);
+    }
+
+    #[test]
+    fn ground_truth_panels_present_or_marked_absent() {
+        let style = PreviewStyle::default();
+        let mut frame = DepthFrame::new(0, 0, Array2::from_elem((12, 40), 10.0f32));
+        let mut ev = Array3::<f32>::zeros((2, 12, 40));
+        ev[[0, 0, 0]] = 1.0;
+        frame.events = Some(ev);
+        assert_eq!(compose(&frame, &style, true).width, 80, "two panels");
+        frame.ground_truth_m = Some(Array2::from_elem((12, 40), 5.0f32));
+        let three = compose(&frame, &style, true);
+        assert_eq!((three.width, three.height), (120, 12));
+        assert_eq!(
+            three.pixel(100, 6),
+            colorize_depth(Array2::from_elem((1, 1), 5.0f32).view(), &style).pixel(0, 0)
+        );
+        frame.ground_truth_m = None;
+        frame.ground_truth_absent = true;
+        let marked = compose(&frame, &style, true);
+        assert_eq!(marked.width, 120, "a panel in place of the missing map");
+        let grey = (80..120)
+            .flat_map(|x| (0..12).map(move |y| (x, y)))
+            .filter(|&(x, y)| marked.pixel(x, y) == [128, 128, 128])
+            .count();
+        let black = (80..120)
+            .flat_map(|x| (0..12).map(move |y| (x, y)))
+            .filter(|&(x, y)| marked.pixel(x, y) == [0, 0, 0])
+            .count();
+        assert!(
+            grey > 10 && grey + black == 40 * 12,
+            "{grey} grey, {black} black"
+        );
     }
 
     #[test]

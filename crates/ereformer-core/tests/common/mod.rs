@@ -1,6 +1,9 @@
 //! Test helpers shared by the integration tests: where `shared/` (specs, fixtures, golden data)
-//! lies relative to the repository.
+//! lies relative to the repository, and [`synthetic`] recordings with a ground-truth depth
+//! topic beside the events.
 #![allow(dead_code)]
+
+pub mod synthetic;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
