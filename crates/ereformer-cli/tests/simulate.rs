@@ -25,16 +25,30 @@ fn simulate_writes_a_recording_info_reads() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "{stderr}");
-    assert!(stderr.contains("1 sequence") && stderr.contains("realtime"), "{stderr}");
+    assert!(
+        stderr.contains("1 sequence") && stderr.contains("realtime"),
+        "{stderr}"
+    );
     let json: Value = serde_json::from_slice(&run.stdout).unwrap();
     let s = &json[0];
     assert_eq!(s["depth_frames"], 5, "{s}");
-    assert_eq!((s["width"].as_u64(), s["height"].as_u64()), (Some(40), Some(30)));
+    assert_eq!(
+        (s["width"].as_u64(), s["height"].as_u64()),
+        (Some(40), Some(30))
+    );
     let events = s["events"].as_u64().unwrap();
     assert!(events > 0);
 
-    let info = ereformer().args(["info", "--json"]).arg(&out).output().unwrap();
-    assert!(info.status.success(), "{}", String::from_utf8_lossy(&info.stderr));
+    let info = ereformer()
+        .args(["info", "--json"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
     let info: Value = serde_json::from_slice(&info.stdout).unwrap();
     let topics = info["topics"].as_array().unwrap();
     let ev = topics
@@ -50,7 +64,13 @@ fn simulate_writes_a_recording_info_reads() {
     assert_eq!(depth["messages"], 5);
 
     // The output exists: refused without --force, replaced with it.
-    let again = ereformer().arg("simulate").arg("-o").arg(&out).args(TINY).output().unwrap();
+    let again = ereformer()
+        .arg("simulate")
+        .arg("-o")
+        .arg(&out)
+        .args(TINY)
+        .output()
+        .unwrap();
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("exists"));
     let forced = ereformer()
@@ -61,7 +81,11 @@ fn simulate_writes_a_recording_info_reads() {
         .args(["--force", "--quiet", "--profile", "ros2"])
         .output()
         .unwrap();
-    assert!(forced.status.success(), "{}", String::from_utf8_lossy(&forced.stderr));
+    assert!(
+        forced.status.success(),
+        "{}",
+        String::from_utf8_lossy(&forced.stderr)
+    );
 }
 
 #[test]
@@ -72,10 +96,22 @@ fn simulate_sets_and_bad_options() {
         .arg("simulate")
         .arg("-o")
         .arg(&set)
-        .args(["--resolution", "24x18", "--duration", "0.1", "--sequences", "2", "-q"])
+        .args([
+            "--resolution",
+            "24x18",
+            "--duration",
+            "0.1",
+            "--sequences",
+            "2",
+            "-q",
+        ])
         .output()
         .unwrap();
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
     assert!(set.join("seq_0000.mcap").is_file() && set.join("seq_0001.mcap").is_file());
 
     for bad in [

@@ -82,7 +82,12 @@ fn check_run_on(
             checked.insert(key);
         }
     }
-    assert!(failures.is_empty(), "{} mismatches:\n{}", failures.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} mismatches:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
     let all: BTreeSet<String> = golden.keys().cloned().collect();
     let missed: Vec<_> = all.difference(&checked).collect();
     assert!(

@@ -70,10 +70,21 @@ fn events_look_like_a_sensor_and_readers_accept_them() {
         let (events, size) = read_events(&path);
         assert_eq!(size, (48, 36));
         assert_eq!(events.len() as u64, summary.events);
-        assert!(summary.events > 1000, "{profile:?}: only {} events", summary.events);
+        assert!(
+            summary.events > 1000,
+            "{profile:?}: only {} events",
+            summary.events
+        );
         let on = events.iter().filter(|e| e.p == 1).count();
-        assert!(on > events.len() / 10 && on < events.len() * 9 / 10, "{on} of {} ON", events.len());
-        assert!(events.windows(2).all(|w| w[0].t <= w[1].t), "times must not go back");
+        assert!(
+            on > events.len() / 10 && on < events.len() * 9 / 10,
+            "{on} of {} ON",
+            events.len()
+        );
+        assert!(
+            events.windows(2).all(|w| w[0].t <= w[1].t),
+            "times must not go back"
+        );
         assert!(events.iter().all(|e| e.x < 48 && e.y < 36));
         let t0 = config.recording.start_time_ns as i64 / 1000;
         assert!(events[0].t > t0 && events.last().unwrap().t <= t0 + 300_000);
@@ -81,7 +92,13 @@ fn events_look_like_a_sensor_and_readers_accept_them() {
         let mut last: HashMap<(u16, u16), i64> = HashMap::new();
         for e in &events {
             if let Some(prev) = last.insert((e.x, e.y), e.t) {
-                assert!(e.t - prev >= 200, "pixel ({}, {}) fired {} µs apart", e.x, e.y, e.t - prev);
+                assert!(
+                    e.t - prev >= 200,
+                    "pixel ({}, {}) fired {} µs apart",
+                    e.x,
+                    e.y,
+                    e.t - prev
+                );
             }
         }
 
@@ -110,8 +127,8 @@ fn events_look_like_a_sensor_and_readers_accept_them() {
         let base = config.recording.start_time_ns;
         let want: Vec<u64> = (0..7).map(|k| base + k * 50_000_000).collect();
         assert_eq!(depth.stamps_ns, want);
-        let e = evaluate_mcaps(&path, &path, &McapPairing::default(), EvalConfig::default())
-            .unwrap();
+        let e =
+            evaluate_mcaps(&path, &path, &McapPairing::default(), EvalConfig::default()).unwrap();
         assert_eq!(e.paired, 7);
         let abs_rel = e.metrics.all.get(Metric::AbsRelDiff);
         assert!(abs_rel < 1e-4, "{:?}", e.metrics);
@@ -159,8 +176,15 @@ fn sets_of_sequences_and_refusals() {
     let out = dir.path().join("set");
     let mut config = tiny(10);
     config.duration_s = 0.1;
-    let s = simulate_sequences(&config, &out, 2, false, &mut |_| {}, &AtomicBool::new(false))
-        .unwrap();
+    let s = simulate_sequences(
+        &config,
+        &out,
+        2,
+        false,
+        &mut |_| {},
+        &AtomicBool::new(false),
+    )
+    .unwrap();
     assert_eq!(s.len(), 2);
     assert_eq!((s[0].seed, s[1].seed), (10, 11));
     assert!(out.join("seq_0000.mcap").is_file() && out.join("seq_0001.mcap").is_file());
@@ -179,7 +203,13 @@ fn sets_of_sequences_and_refusals() {
     let mut bad = config.clone();
     bad.duration_s = -1.0;
     assert!(matches!(
-        simulate(&bad, &dir.path().join("x.mcap"), false, &mut |_| {}, &AtomicBool::new(false)),
+        simulate(
+            &bad,
+            &dir.path().join("x.mcap"),
+            false,
+            &mut |_| {},
+            &AtomicBool::new(false)
+        ),
         Err(SimError::Config(_))
     ));
     assert!(!dir.path().join("x.mcap").exists());

@@ -96,10 +96,7 @@ fn twenty_steps_on_one_sequence_lower_the_loss() {
     let losses: Vec<f64> = (0..20).map(|_| trainer.step().unwrap().loss).collect();
     let first = losses[0];
     let last = losses[17..].iter().sum::<f64>() / 3.0;
-    assert!(
-        last < 0.7 * first,
-        "loss did not drop by 30 %: {losses:?}"
-    );
+    assert!(last < 0.7 * first, "loss did not drop by 30 %: {losses:?}");
 }
 
 fn weights_of(trainer: &Trainer) -> std::collections::BTreeMap<String, Vec<f32>> {
@@ -149,7 +146,11 @@ fn resuming_continues_exactly() {
     }
     // A different total is a different schedule: refused.
     let mut other = tiny_trainer(&path, 5, 1e-3, 2);
-    assert!(other.restore(&ckpt).unwrap_err().to_string().contains("total steps"));
+    assert!(other
+        .restore(&ckpt)
+        .unwrap_err()
+        .to_string()
+        .contains("total steps"));
 }
 
 #[test]

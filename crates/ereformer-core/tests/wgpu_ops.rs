@@ -9,7 +9,9 @@ fn wgpu() -> Device {
 }
 
 fn values(n: usize) -> Vec<f32> {
-    (0..n).map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5).collect()
+    (0..n)
+        .map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5)
+        .collect()
 }
 
 fn on<const D: usize>(v: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
@@ -20,7 +22,11 @@ fn same<const D: usize>(what: &str, cpu: Tensor<D>, gpu: Tensor<D>) {
     assert_eq!(cpu.dims(), gpu.dims(), "{what}: shape");
     let a: Vec<f32> = cpu.into_data().try_to_vec::<f32>().expect("f32");
     let b: Vec<f32> = gpu.into_data().try_to_vec::<f32>().expect("f32");
-    let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    let diff = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
     assert!(diff < 1e-5, "{what}: max diff {diff}");
 }
 
@@ -68,7 +74,12 @@ fn snapshot_is_not_overwritten_by_later_in_place_ops() {
     };
     let (cpu_seen, cpu_y) = run(&Device::flex());
     let (gpu_seen, gpu_y) = run(&wgpu());
-    let diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    let diff = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    };
     assert!(diff(&cpu_seen, &gpu_seen) < 1e-5, "snapshot");
     assert!(diff(&cpu_y, &gpu_y) < 1e-5, "result");
 }

@@ -503,9 +503,12 @@ impl NativeState {
         let mut out = Vec::with_capacity(4);
         for s in states {
             let [b, n, c] = s.dims();
-            let values = ereformer_core::model::snapshot(s).try_to_vec::<f32>().map_err(|e| {
-                value_error("InternalError", format!("cannot read the state: {e:?}")).into_py(py)
-            })?;
+            let values = ereformer_core::model::snapshot(s)
+                .try_to_vec::<f32>()
+                .map_err(|e| {
+                    value_error("InternalError", format!("cannot read the state: {e:?}"))
+                        .into_py(py)
+                })?;
             let a = Array3::from_shape_vec((b, n, c), values)
                 .map_err(|e| value_error("InternalError", e.to_string()).into_py(py))?;
             out.push(a.into_pyarray(py));

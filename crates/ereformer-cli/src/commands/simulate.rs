@@ -96,8 +96,14 @@ pub fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("resolution `{s}`: expected WIDTHxHEIGHT, e.g. 346x260"))?;
-    let w: u32 = w.trim().parse().map_err(|_| format!("`{w}` is not a width"))?;
-    let h: u32 = h.trim().parse().map_err(|_| format!("`{h}` is not a height"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{w}` is not a width"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{h}` is not a height"))?;
     if w == 0 || h == 0 {
         return Err(format!("resolution `{s}` is empty"));
     }

@@ -13,8 +13,7 @@ use clap::Args;
 use ereformer_core::model::{Ereformer, EreformerConfig, Preset};
 use ereformer_core::tensors::Representation;
 use ereformer_core::train::{
-    run, Budget, DatasetConfig, Recording, RunEvent, RunOptions, TrainConfig, Trainer,
-    TrainingSet,
+    run, Budget, DatasetConfig, Recording, RunEvent, RunOptions, TrainConfig, Trainer, TrainingSet,
 };
 use ereformer_core::weights::{init_encoder, Checkpoint};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -106,8 +105,14 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let (h, w) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("`{s}` is not HxW (e.g. 224x224)"))?;
-    let h = h.trim().parse::<usize>().map_err(|e| format!("height `{h}`: {e}"))?;
-    let w = w.trim().parse::<usize>().map_err(|e| format!("width `{w}`: {e}"))?;
+    let h = h
+        .trim()
+        .parse::<usize>()
+        .map_err(|e| format!("height `{h}`: {e}"))?;
+    let w = w
+        .trim()
+        .parse::<usize>()
+        .map_err(|e| format!("width `{w}`: {e}"))?;
     if h == 0 || w == 0 {
         return Err(format!("`{s}`: both sides must be ≥ 1"));
     }
@@ -118,8 +123,9 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 fn starting_point(args: &TrainArgs) -> anyhow::Result<(Checkpoint, EreformerConfig)> {
     let from_file = args.resume.as_ref().or(args.weights.as_ref());
     let mut checkpoint = match from_file {
-        Some(path) => Checkpoint::open(path)
-            .with_context(|| format!("loading weights {}", path.display()))?,
+        Some(path) => {
+            Checkpoint::open(path).with_context(|| format!("loading weights {}", path.display()))?
+        }
         None => {
             let config = args
                 .preset
@@ -212,8 +218,10 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
         let bar = ProgressBar::new(trainer.total_steps());
         bar.set_position(trainer.steps_done());
         bar.set_style(
-            ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg} ETA {eta}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg} ETA {eta}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
         bar.enable_steady_tick(Duration::from_millis(200));
         bar
@@ -233,8 +241,17 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
                 None => {}
             }
         }
-        RunEvent::Validation { step, loss, metrics } => {
-            let get = |k: &str| metrics.iter().find(|(n, _)| n == k).map_or(f64::NAN, |(_, v)| *v);
+        RunEvent::Validation {
+            step,
+            loss,
+            metrics,
+        } => {
+            let get = |k: &str| {
+                metrics
+                    .iter()
+                    .find(|(n, _)| n == k)
+                    .map_or(f64::NAN, |(_, v)| *v)
+            };
             let line = format!(
                 "validation at step {step}: loss {loss:.4}, abs_rel {:.4}, δ<1.25 {:.4}",
                 get("abs_rel_diff"),

@@ -108,7 +108,8 @@ const NS_PER_S: u64 = 1_000_000_000;
 /// ROS 2 CDR, little-endian, as `rmw`/rosbag2 writes it: alignment is measured from the byte
 /// after the 4-byte encapsulation header.
 pub fn encode_cdr(msg: &ImageMsg<'_>) -> Vec<u8> {
-    let mut w = CdrWriter::with_capacity(60 + msg.frame_id.len() + msg.encoding.len() + msg.data.len());
+    let mut w =
+        CdrWriter::with_capacity(60 + msg.frame_id.len() + msg.encoding.len() + msg.data.len());
     w.time_ns(msg.stamp_ns);
     w.string(&msg.frame_id);
     w.u32(msg.height);
@@ -123,7 +124,8 @@ pub fn encode_cdr(msg: &ImageMsg<'_>) -> Vec<u8> {
 /// ROS 1, as MVSEC's bags (and their MCAP conversions) carry depth. ROS 1 headers have a
 /// `seq`, which the message itself does not keep, so the caller passes it.
 pub fn encode_ros1(msg: &ImageMsg<'_>, seq: u32) -> Vec<u8> {
-    let mut w = Ros1Writer::with_capacity(40 + msg.frame_id.len() + msg.encoding.len() + msg.data.len());
+    let mut w =
+        Ros1Writer::with_capacity(40 + msg.frame_id.len() + msg.encoding.len() + msg.data.len());
     w.header(seq, msg.stamp_ns, &msg.frame_id);
     w.u32(msg.height);
     w.u32(msg.width);

@@ -153,7 +153,9 @@ impl Trace {
     fn record<const D: usize>(trace: &mut Option<&mut Trace>, name: &str, tensor: &Tensor<D>) {
         if let Some(trace) = trace.as_deref_mut() {
             if trace.record_tensors {
-                trace.tensors.insert(name.to_owned(), super::snapshot(tensor));
+                trace
+                    .tensors
+                    .insert(name.to_owned(), super::snapshot(tensor));
             }
         }
     }
@@ -353,12 +355,12 @@ impl Ereformer {
                     values: TensorValues::I64(values.clone()),
                 },
                 layout => {
-                    let (shape, values) = collect
-                        .0
-                        .remove(&param_id_for(&entry.key))
-                        .ok_or_else(|| WeightsError::Write {
-                            path: "<network>".into(),
-                            reason: format!("parameter `{}` is not in the network", entry.key),
+                    let (shape, values) =
+                        collect.0.remove(&param_id_for(&entry.key)).ok_or_else(|| {
+                            WeightsError::Write {
+                                path: "<network>".into(),
+                                reason: format!("parameter `{}` is not in the network", entry.key),
+                            }
                         })?;
                     match (layout, shape.as_slice()) {
                         (ParamLayout::Transposed, &[rows, cols]) => RawTensor {

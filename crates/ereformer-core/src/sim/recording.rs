@@ -91,7 +91,9 @@ impl RecordingConfig {
             )));
         }
         if self.packet_us == 0 {
-            return Err(SimError::Config("packet length must be at least 1 µs".into()));
+            return Err(SimError::Config(
+                "packet length must be at least 1 µs".into(),
+            ));
         }
         Ok(())
     }
@@ -175,8 +177,12 @@ fn pose_schema(profile: RosProfile) -> String {
             "std_msgs/Header header\ngeometry_msgs/Pose pose\n\n{sep}\nMSG: std_msgs/Header\n\
              builtin_interfaces/Time stamp\nstring frame_id\n\n{sep}\nMSG: \
              builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n{}",
-            POSE_PARTS.replace("\nPoint position", "\ngeometry_msgs/Point position")
-                .replace("\nQuaternion orientation", "\ngeometry_msgs/Quaternion orientation"),
+            POSE_PARTS
+                .replace("\nPoint position", "\ngeometry_msgs/Point position")
+                .replace(
+                    "\nQuaternion orientation",
+                    "\ngeometry_msgs/Quaternion orientation"
+                ),
             sep = "=".repeat(80)
         ),
     }
@@ -277,7 +283,11 @@ impl SequenceWriter {
             .add_channel(s, &config.depth_topic, msg_enc, &none)
             .map_err(err)?;
         let s = writer
-            .add_schema(pose_name, schema_enc, pose_schema(config.profile).as_bytes())
+            .add_schema(
+                pose_name,
+                schema_enc,
+                pose_schema(config.profile).as_bytes(),
+            )
             .map_err(err)?;
         let pose_channel = writer
             .add_channel(s, &config.pose_topic, msg_enc, &none)

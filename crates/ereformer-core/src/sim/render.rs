@@ -134,11 +134,7 @@ impl Renderer {
     }
 
     /// The tiles a solid can cover: the screen rectangle of its bounding box's corners.
-    fn tile_rect(
-        &self,
-        shape: &Shape,
-        to_camera: &Mat3,
-    ) -> Option<(usize, usize, usize, usize)> {
+    fn tile_rect(&self, shape: &Shape, to_camera: &Mat3) -> Option<(usize, usize, usize, usize)> {
         let (min, max) = shape.bounds();
         let k = &self.k;
         let mut in_front = 0;
@@ -330,7 +326,10 @@ mod tests {
             let ray = k.ray(7, v);
             if ray.y > 0.0 {
                 let expected = 2.0 / ray.y;
-                assert!(((z as f64) - expected).abs() / expected < 1e-4, "row {v}: {z}");
+                assert!(
+                    ((z as f64) - expected).abs() / expected < 1e-4,
+                    "row {v}: {z}"
+                );
             } else {
                 assert!(z.is_nan(), "row {v} sees sky");
             }

@@ -86,8 +86,14 @@ impl SceneConfig {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Shape {
     /// An axis-aligned box.
-    Aabb { min: Vec3, max: Vec3 },
-    Sphere { center: Vec3, radius: f64 },
+    Aabb {
+        min: Vec3,
+        max: Vec3,
+    },
+    Sphere {
+        center: Vec3,
+        radius: f64,
+    },
 }
 
 impl Shape {
@@ -122,7 +128,12 @@ impl Shape {
         match *self {
             Shape::Aabb { min, max } => {
                 let d = |v: f64, lo: f64, hi: f64| (lo - v).max(0.0).max(v - hi);
-                Vec3::new(d(p.x, min.x, max.x), d(p.y, min.y, max.y), d(p.z, min.z, max.z)).norm()
+                Vec3::new(
+                    d(p.x, min.x, max.x),
+                    d(p.y, min.y, max.y),
+                    d(p.z, min.z, max.z),
+                )
+                .norm()
             }
             Shape::Sphere { center, radius } => ((p - center).norm() - radius).max(0.0),
         }
@@ -330,7 +341,10 @@ impl Scene {
             for _ in 0..8 {
                 let size = pick(rng, config.clutter_size_m);
                 let x = pick(rng, (x_lo, x_hi));
-                let y = pick(rng, (street.0 + size * 0.5, street.1 - size * 0.5).min_max());
+                let y = pick(
+                    rng,
+                    (street.0 + size * 0.5, street.1 - size * 0.5).min_max(),
+                );
                 let floating = rng.random_bool(0.3);
                 let z0 = if floating { pick(rng, (0.5, 4.0)) } else { 0.0 };
                 let shape = if rng.random_bool(0.5) {
@@ -429,7 +443,10 @@ mod tests {
         let h = intersect(&b, d, inv(d), f64::INFINITY).unwrap();
         assert!((h.t - 5.0).abs() < 1e-12);
         assert_eq!(h.normal, Vec3::new(-1.0, 0.0, 0.0));
-        assert!(intersect(&b, d, inv(d), 4.0).is_none(), "t_max bounds the hit");
+        assert!(
+            intersect(&b, d, inv(d), 4.0).is_none(),
+            "t_max bounds the hit"
+        );
         let back = Vec3::new(-1.0, 0.0, 0.0);
         assert!(intersect(&b, back, inv(back), f64::INFINITY).is_none());
 
@@ -449,7 +466,11 @@ mod tests {
         let tr = Trajectory::random(&TrajectoryConfig::default(), &mut rng).unwrap();
         let config = SceneConfig::default();
         let scene = Scene::random(&config, &tr, 20.0, &mut rng).unwrap();
-        assert!(scene.objects().len() > 50, "{} objects", scene.objects().len());
+        assert!(
+            scene.objects().len() > 50,
+            "{} objects",
+            scene.objects().len()
+        );
         for i in 0..=400 {
             let p = tr.position(i as f64 * 0.05);
             for o in scene.objects() {

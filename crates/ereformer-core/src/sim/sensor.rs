@@ -224,7 +224,11 @@ impl EventSensor {
                             noise_at += 1;
                         }
                         if noise_at > start {
-                            pending.extend(noise[start..noise_at].iter().map(|&(_, t, p)| (t, p, false)));
+                            pending.extend(
+                                noise[start..noise_at]
+                                    .iter()
+                                    .map(|&(_, t, p)| (t, p, false)),
+                            );
                             pending.sort_by_key(|e| e.0);
                         }
                         for &(t, p, _) in &pending {
@@ -307,26 +311,34 @@ fn row_noise(
     dt: f64,
 ) -> Vec<(u32, i64, u8)> {
     // One stream per (frame, row): SplitMix64-style mixing keeps neighbouring streams apart.
-    let mut key = seed ^ frame.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (y as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    let mut key = seed
+        ^ frame.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (y as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     key = (key ^ (key >> 31)).wrapping_mul(0x94d0_49bb_1331_11eb);
     let mut rng = ChaCha8Rng::seed_from_u64(key);
     let mut out = Vec::new();
-    let draw = |rng: &mut ChaCha8Rng, lambda: f64, x: Option<u32>, out: &mut Vec<(u32, i64, u8)>| {
-        if lambda <= 0.0 {
-            return;
-        }
-        let n = match Poisson::new(lambda) {
-            Ok(p) => p.sample(rng) as u64,
-            Err(_) => 0,
+    let draw =
+        |rng: &mut ChaCha8Rng, lambda: f64, x: Option<u32>, out: &mut Vec<(u32, i64, u8)>| {
+            if lambda <= 0.0 {
+                return;
+            }
+            let n = match Poisson::new(lambda) {
+                Ok(p) => p.sample(rng) as u64,
+                Err(_) => 0,
+            };
+            for _ in 0..n {
+                let x = x.unwrap_or_else(|| rng.random_range(0..width as u32));
+                // (t0, t1]: the interval's own end belongs to it, its start to the one before.
+                let t = t0_us + 1 + (rng.random::<f64>() * (dt - 1.0).max(0.0)).round() as i64;
+                out.push((x, t, rng.random_bool(0.5) as u8));
+            }
         };
-        for _ in 0..n {
-            let x = x.unwrap_or_else(|| rng.random_range(0..width as u32));
-            // (t0, t1]: the interval's own end belongs to it, its start to the one before.
-            let t = t0_us + 1 + (rng.random::<f64>() * (dt - 1.0).max(0.0)).round() as i64;
-            out.push((x, t, rng.random_bool(0.5) as u8));
-        }
-    };
-    draw(&mut rng, cfg.noise_hz * width as f64 * dt * 1e-6, None, &mut out);
+    draw(
+        &mut rng,
+        cfg.noise_hz * width as f64 * dt * 1e-6,
+        None,
+        &mut out,
+    );
     if cfg.hot_pixel_hz > 0.0 {
         for &x in hot {
             draw(&mut rng, cfg.hot_pixel_hz * dt * 1e-6, Some(x), &mut out);

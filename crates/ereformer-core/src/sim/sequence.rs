@@ -173,7 +173,8 @@ fn next_step_us(
     } else {
         f64::INFINITY
     };
-    step.clamp(t.min_step_us as f64, t.max_step_us as f64).round() as i64
+    step.clamp(t.min_step_us as f64, t.max_step_us as f64)
+        .round() as i64
 }
 
 /// Simulates one sequence into the MCAP file `output`.
@@ -342,7 +343,10 @@ fn metadata(config: &SimConfig) -> Result<BTreeMap<String, String>, SimError> {
         ("fy", k.fy.to_string()),
         ("cx", k.cx.to_string()),
         ("cy", k.cy.to_string()),
-        ("depth", "z-depth in metres, NaN where no geometry".to_owned()),
+        (
+            "depth",
+            "z-depth in metres, NaN where no geometry".to_owned(),
+        ),
         ("config", json),
     ]
     .into_iter()

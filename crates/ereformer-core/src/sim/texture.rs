@@ -177,8 +177,14 @@ mod tests {
                 near = (near.0.min(a), near.1.max(a));
                 far = (far.0.min(b), far.1.max(b));
             }
-            assert!(near.1 - near.0 > 0.2 * t.albedo, "too little contrast up close");
-            assert!(far.1 - far.0 < 0.05 * t.albedo, "a distant surface must not flicker");
+            assert!(
+                near.1 - near.0 > 0.2 * t.albedo,
+                "too little contrast up close"
+            );
+            assert!(
+                far.1 - far.0 < 0.05 * t.albedo,
+                "a distant surface must not flicker"
+            );
         }
     }
 }

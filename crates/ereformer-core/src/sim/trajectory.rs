@@ -116,7 +116,10 @@ impl Wobble {
     }
 
     fn value(&self, t: f64) -> f64 {
-        self.terms.iter().map(|&(a, w, p)| a * (w * t + p).sin()).sum()
+        self.terms
+            .iter()
+            .map(|&(a, w, p)| a * (w * t + p).sin())
+            .sum()
     }
 
     fn rate(&self, t: f64) -> f64 {
@@ -269,7 +272,10 @@ mod tests {
         }
         // Mean speed within the variation band.
         let mean = tr.position(60.0).x / 60.0;
-        assert!((mean - c.speed).abs() < c.speed * c.speed_variation, "{mean}");
+        assert!(
+            (mean - c.speed).abs() < c.speed * c.speed_variation,
+            "{mean}"
+        );
     }
 
     #[test]

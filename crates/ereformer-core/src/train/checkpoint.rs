@@ -66,8 +66,12 @@ impl Trainer {
     /// weights come last, so a weights file with sidecars is always a complete checkpoint.
     pub fn save(&self, weights: &Path, force: bool) -> Result<(), TrainError> {
         let (optim_path, state_path) = sidecars(weights);
-        let optim = self.optim.into_bytes().map_err(|e| err(&optim_path, format!("{e:?}")))?;
-        crate::atomic::write_file(&optim_path, &optim[..], force).map_err(|e| err(&optim_path, e))?;
+        let optim = self
+            .optim
+            .into_bytes()
+            .map_err(|e| err(&optim_path, format!("{e:?}")))?;
+        crate::atomic::write_file(&optim_path, &optim[..], force)
+            .map_err(|e| err(&optim_path, e))?;
         let state = self.state();
         let json = serde_json::to_vec_pretty(&state).map_err(|e| err(&state_path, e))?;
         crate::atomic::write_file(&state_path, &json, force).map_err(|e| err(&state_path, e))?;
@@ -102,13 +106,25 @@ impl Trainer {
             )
         };
         if state.total_steps != mine.total_steps {
-            return Err(mismatch("total steps", state.total_steps.to_string(), mine.total_steps.to_string()));
+            return Err(mismatch(
+                "total steps",
+                state.total_steps.to_string(),
+                mine.total_steps.to_string(),
+            ));
         }
         if state.seed != mine.seed {
-            return Err(mismatch("seed", state.seed.to_string(), mine.seed.to_string()));
+            return Err(mismatch(
+                "seed",
+                state.seed.to_string(),
+                mine.seed.to_string(),
+            ));
         }
         if state.batch_size != mine.batch_size {
-            return Err(mismatch("batch size", state.batch_size.to_string(), mine.batch_size.to_string()));
+            return Err(mismatch(
+                "batch size",
+                state.batch_size.to_string(),
+                mine.batch_size.to_string(),
+            ));
         }
         if state.sequence_length != mine.sequence_length {
             return Err(mismatch(
@@ -118,7 +134,11 @@ impl Trainer {
             ));
         }
         if state.crop != mine.crop {
-            return Err(mismatch("crop", format!("{:?}", state.crop), format!("{:?}", mine.crop)));
+            return Err(mismatch(
+                "crop",
+                format!("{:?}", state.crop),
+                format!("{:?}", mine.crop),
+            ));
         }
         if state.lr != mine.lr {
             return Err(mismatch("lr", state.lr.to_string(), mine.lr.to_string()));

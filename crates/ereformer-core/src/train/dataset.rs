@@ -234,12 +234,10 @@ impl TrainingSet {
                     ),
                 });
             }
-            sequences.extend(
-                (0..rec.items.len() / l).map(|k| SequenceRef {
-                    recording: r,
-                    start: k * l,
-                }),
-            );
+            sequences.extend((0..rec.items.len() / l).map(|k| SequenceRef {
+                recording: r,
+                start: k * l,
+            }));
         }
         Ok(Self {
             recordings,
@@ -301,10 +299,7 @@ impl TrainingSet {
 
 /// `(int(H·r), int(W·r))`, as the reference's resize.
 fn scaled(size: (usize, usize), r: f64) -> (usize, usize) {
-    (
-        (size.0 as f64 * r) as usize,
-        (size.1 as f64 * r) as usize,
-    )
+    ((size.0 as f64 * r) as usize, (size.1 as f64 * r) as usize)
 }
 
 /// Output pixel → source pixel of one augmentation: nearest-neighbour rescale (PyTorch's
@@ -368,8 +363,12 @@ mod tests {
             path: "mem".into(),
             items: (0..n)
                 .map(|k| Item {
-                    input: Array3::from_shape_fn((3, h, w), |(c, y, x)| (c * 100 + y * w + x) as f32),
-                    depth_m: Array2::from_shape_fn((h, w), |(y, x)| 2.0 + (y * w + x) as f32 + k as f32),
+                    input: Array3::from_shape_fn((3, h, w), |(c, y, x)| {
+                        (c * 100 + y * w + x) as f32
+                    }),
+                    depth_m: Array2::from_shape_fn((h, w), |(y, x)| {
+                        2.0 + (y * w + x) as f32 + k as f32
+                    }),
                     stamp_ns: k as u64,
                 })
                 .collect(),
@@ -387,7 +386,11 @@ mod tests {
         let set =
             TrainingSet::from_recordings(vec![recording(9, (4, 5)), recording(4, (4, 5))], &config)
                 .unwrap();
-        let starts: Vec<_> = set.sequences.iter().map(|s| (s.recording, s.start)).collect();
+        let starts: Vec<_> = set
+            .sequences
+            .iter()
+            .map(|s| (s.recording, s.start))
+            .collect();
         assert_eq!(starts, vec![(0, 0), (0, 4), (1, 0)]);
     }
 

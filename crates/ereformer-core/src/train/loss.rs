@@ -76,7 +76,10 @@ pub fn multi_scale_gradient(pred: Tensor<4>, target: Tensor<4>, config: &LossCon
         } else {
             let pool = |t: Tensor<4>| avg_pool2d(t, AvgPoolOptions::new([k, k]));
             // A pooled pixel is NaN in the reference as soon as one input is.
-            (pool(delta.clone()), pool(known.clone()).greater_elem(1.0 - 1e-4).float())
+            (
+                pool(delta.clone()),
+                pool(known.clone()).greater_elem(1.0 - 1e-4).float(),
+            )
         };
         let grad = conv2d(
             replicate_pad(d),
@@ -180,7 +183,10 @@ mod tests {
     use burn::tensor::Device;
 
     fn map(values: &[f32], h: usize, w: usize) -> Tensor<4> {
-        Tensor::from_data(TensorData::new(values.to_vec(), [1, 1, h, w]), &Device::flex())
+        Tensor::from_data(
+            TensorData::new(values.to_vec(), [1, 1, h, w]),
+            &Device::flex(),
+        )
     }
 
     fn scalar(t: Tensor<1>) -> f64 {
@@ -227,7 +233,11 @@ mod tests {
             gradient_scales: [1, 1, 1, 1],
             ..LossConfig::default()
         };
-        let v = scalar(multi_scale_gradient(map(&pred, 4, 4), map(&target, 4, 4), &config));
+        let v = scalar(multi_scale_gradient(
+            map(&pred, 4, 4),
+            map(&target, 4, 4),
+            &config,
+        ));
         assert!(v.abs() < 1e-7, "{v}");
     }
 

@@ -12,8 +12,8 @@
 pub mod checkpoint;
 pub mod dataset;
 pub mod loss;
-pub mod schedule;
 pub mod run;
+pub mod schedule;
 mod trainer;
 
 use std::path::PathBuf;
@@ -21,8 +21,8 @@ use std::path::PathBuf;
 pub use checkpoint::TrainState;
 pub use dataset::{DatasetConfig, Recording, TrainingSet};
 pub use loss::LossConfig;
-pub use schedule::OneCycle;
 pub use run::{checkpoint_path, run, RunEvent, RunOptions};
+pub use schedule::OneCycle;
 pub use trainer::{StepStats, Trainer, Validation};
 
 use crate::binning::BinningError;

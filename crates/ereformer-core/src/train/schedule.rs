@@ -49,7 +49,11 @@ impl OneCycle {
             cos(self.initial_lr(), self.max_lr, pct)
         } else {
             let span = last - warm_end;
-            let pct = if span > 0.0 { (s - warm_end) / span } else { 1.0 };
+            let pct = if span > 0.0 {
+                (s - warm_end) / span
+            } else {
+                1.0
+            };
             cos(self.max_lr, self.min_lr(), pct)
         }
     }
@@ -72,7 +76,8 @@ mod tests {
         assert!(close(s.lr(500), 4e-7));
         assert!(close(s.lr(64), (1e-3 + 4e-7) / 2.0));
         // Step 10 of the warm-up: pct 10/29, lr = 1e-3 + (4e-5 − 1e-3)/2·(cos(π·10/29) + 1).
-        let expected = 1e-3 + (4e-5 - 1e-3) / 2.0 * ((std::f64::consts::PI * 10.0 / 29.0).cos() + 1.0);
+        let expected =
+            1e-3 + (4e-5 - 1e-3) / 2.0 * ((std::f64::consts::PI * 10.0 / 29.0).cos() + 1.0);
         assert!(close(s.lr(10), expected));
         assert!(s.lr(10) > s.lr(5) && s.lr(40) < s.lr(30));
     }

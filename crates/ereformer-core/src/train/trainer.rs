@@ -234,7 +234,8 @@ impl Trainer {
                 let target = Array2::from_shape_fn((ch, cw), |(i, j)| {
                     norm.to_normalized(item.depth_m[[r0 + i, c0 + j]])
                 });
-                let x = Tensor::<4>::from_data(TensorData::new(input, [1, channels, ch, cw]), &device);
+                let x =
+                    Tensor::<4>::from_data(TensorData::new(input, [1, channels, ch, cw]), &device);
                 let (pred, next) = model.forward(x, &state, &res, None);
                 state = next;
                 let y = Tensor::<4>::from_data(
@@ -247,9 +248,13 @@ impl Trainer {
                     loss_sum += scalar(&l.total);
                     frames += 1;
                 }
-                let values = pred.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| {
-                    TrainError::Config(format!("reading the prediction back: {e:?}"))
-                })?;
+                let values = pred
+                    .into_data()
+                    .convert::<f32>()
+                    .try_into_vec::<f32>()
+                    .map_err(|e| {
+                        TrainError::Config(format!("reading the prediction back: {e:?}"))
+                    })?;
                 let pred = Array2::from_shape_vec((ch, cw), values)
                     .map_err(|e| TrainError::Config(e.to_string()))?;
                 evaluator.add_frame(pred.view(), target.view())?;

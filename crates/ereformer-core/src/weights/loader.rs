@@ -260,8 +260,11 @@ impl<'a> WeightLoader<'a> {
         let mut linear = LinearConfig::new(d_in, d_out)
             .with_bias(false)
             .init(&self.device);
-        linear.weight =
-            self.keyed_param(self.key("weight"), weight.transpose(), ParamLayout::Transposed);
+        linear.weight = self.keyed_param(
+            self.key("weight"),
+            weight.transpose(),
+            ParamLayout::Transposed,
+        );
         linear.bias = bias;
         Ok(linear)
     }
@@ -307,7 +310,9 @@ impl<'a> WeightLoader<'a> {
             Source::Checkpoint(c) => c,
             Source::Init(initializer) => {
                 // Written out like the reference's buffer so the file loads there too.
-                initializer.borrow_mut().record_index(key.clone(), shape, expected);
+                initializer
+                    .borrow_mut()
+                    .record_index(key.clone(), shape, expected);
                 self.note(key, ParamLayout::Index(shape.to_vec(), expected.to_vec()));
                 return Ok(());
             }

@@ -173,14 +173,26 @@ mod tests {
     #[test]
     fn key_mapping_follows_the_spec_table() {
         let cases = [
-            ("layers.1.blocks.0.attn.qkv.weight", "stages.1.blocks.0.attn.w_msa.qkv.weight"),
+            (
+                "layers.1.blocks.0.attn.qkv.weight",
+                "stages.1.blocks.0.attn.w_msa.qkv.weight",
+            ),
             (
                 "layers.0.blocks.1.attn.relative_position_bias_table",
                 "stages.0.blocks.1.attn.w_msa.relative_position_bias_table",
             ),
-            ("layers.2.blocks.3.mlp.fc1.bias", "stages.2.blocks.3.ffn.layers.0.0.bias"),
-            ("layers.2.blocks.3.mlp.fc2.weight", "stages.2.blocks.3.ffn.layers.1.weight"),
-            ("layers.0.downsample.reduction.weight", "stages.0.downsample.reduction.weight"),
+            (
+                "layers.2.blocks.3.mlp.fc1.bias",
+                "stages.2.blocks.3.ffn.layers.0.0.bias",
+            ),
+            (
+                "layers.2.blocks.3.mlp.fc2.weight",
+                "stages.2.blocks.3.ffn.layers.1.weight",
+            ),
+            (
+                "layers.0.downsample.reduction.weight",
+                "stages.0.downsample.reduction.weight",
+            ),
             ("patch_embed.proj.weight", "patch_embed.projection.weight"),
             ("patch_embed.norm.bias", "patch_embed.norm.bias"),
         ];
@@ -204,7 +216,13 @@ mod tests {
         };
         let r = permute_merge(&t, true).unwrap();
         // c0: (0,0)→p0→0, (0,1)→p2→4, (1,0)→p1→2, (1,1)→p3→6; c1: the same + 1.
-        assert_eq!(r.values, TensorValues::F32(vec![0.0, 4.0, 2.0, 6.0, 1.0, 5.0, 3.0, 7.0]));
-        assert_eq!(permute_merge(&r, false).unwrap().values, TensorValues::F32(ms));
+        assert_eq!(
+            r.values,
+            TensorValues::F32(vec![0.0, 4.0, 2.0, 6.0, 1.0, 5.0, 3.0, 7.0])
+        );
+        assert_eq!(
+            permute_merge(&r, false).unwrap().values,
+            TensorValues::F32(ms)
+        );
     }
 }

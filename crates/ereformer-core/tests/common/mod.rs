@@ -109,7 +109,9 @@ impl TrainingMcap {
         b.extend_from_slice(&(n as u32).to_le_bytes());
         for e in 0..n {
             // Spread inside (stamp_{k-1}, stamp_k), strictly before stamp_k.
-            let t = self.stamp_ns(k) - self.period_ns + 1_000 + e as u64 * (self.period_ns / (2 * n as u64 + 2));
+            let t = self.stamp_ns(k) - self.period_ns
+                + 1_000
+                + e as u64 * (self.period_ns / (2 * n as u64 + 2));
             b.extend_from_slice(&((k % self.width) as u16).to_le_bytes());
             b.extend_from_slice(&((e % self.height) as u16).to_le_bytes());
             b.extend_from_slice(&((t / 1_000_000_000) as u32).to_le_bytes());
@@ -124,16 +126,29 @@ impl TrainingMcap {
         let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
         let mut w = mcap::WriteOptions::new().create(file).unwrap();
         let ev_schema = w
-            .add_schema("dvs_msgs/EventArray", "ros1msg", b"Header header\nuint32 height\nuint32 width\nEvent[] events\n")
+            .add_schema(
+                "dvs_msgs/EventArray",
+                "ros1msg",
+                b"Header header\nuint32 height\nuint32 width\nEvent[] events\n",
+            )
             .unwrap();
         let img_schema = w
-            .add_schema("sensor_msgs/msg/Image", "ros2msg", b"std_msgs/Header header\n")
+            .add_schema(
+                "sensor_msgs/msg/Image",
+                "ros2msg",
+                b"std_msgs/Header header\n",
+            )
             .unwrap();
         let events = w
             .add_channel(ev_schema, "/davis/left/events", "ros1", &BTreeMap::new())
             .unwrap();
         let depth = w
-            .add_channel(img_schema, "/davis/left/depth_image_raw", "cdr", &BTreeMap::new())
+            .add_channel(
+                img_schema,
+                "/davis/left/depth_image_raw",
+                "cdr",
+                &BTreeMap::new(),
+            )
             .unwrap();
         for k in 0..self.frames {
             let stamp = self.stamp_ns(k);
@@ -144,7 +159,8 @@ impl TrainingMcap {
                     log_time: stamp - self.period_ns / 2,
                     publish_time: stamp - self.period_ns / 2,
                 };
-                w.write_to_known_channel(&header, &self.events_msg(k)).unwrap();
+                w.write_to_known_channel(&header, &self.events_msg(k))
+                    .unwrap();
             }
             let map = self.depth(k);
             let data: Vec<u8> = map.iter().flat_map(|v| v.to_le_bytes()).collect();
@@ -164,7 +180,8 @@ impl TrainingMcap {
                 log_time: stamp,
                 publish_time: stamp,
             };
-            w.write_to_known_channel(&header, &encode_cdr(&msg)).unwrap();
+            w.write_to_known_channel(&header, &encode_cdr(&msg))
+                .unwrap();
         }
         w.finish().unwrap();
     }
@@ -196,7 +213,10 @@ pub fn write_raw_safetensors(
     let views: Vec<(String, safetensors::tensor::TensorView)> = buffers
         .iter()
         .map(|(k, dt, shape, bytes)| {
-            (k.clone(), safetensors::tensor::TensorView::new(*dt, shape.clone(), bytes).unwrap())
+            (
+                k.clone(),
+                safetensors::tensor::TensorView::new(*dt, shape.clone(), bytes).unwrap(),
+            )
         })
         .collect();
     let bytes = safetensors::serialize(views, None).unwrap();
