@@ -398,22 +398,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     };
 
     // Ctrl-C stops after the current bin; the output is then finished with the bins so far.
-    let cancel = Arc::new(AtomicBool::new(false));
-    {
-        let cancel = cancel.clone();
-        let _ = ctrlc::set_handler(move || cancel.store(true, Ordering::Relaxed));
-    }
-    let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
-        let bar = ProgressBar::new(0);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {wide_bar} {msg} ETA {eta}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.enable_steady_tick(Duration::from_millis(200));
-        bar
-    });
+    let cancel = super::cancel_on_ctrl_c();
+    let bar = super::progress_bar(args.quiet, 0, "{wide_bar} {msg}");
     let started = Instant::now();
     let mut on_progress = |p: &Progress| {
         if let Some(bar) = &bar {

@@ -146,22 +146,8 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
     }
 
     // Ctrl-C stops after the current frame; the output is then finished with what is done.
-    let cancel = Arc::new(AtomicBool::new(false));
-    {
-        let cancel = cancel.clone();
-        let _ = ctrlc::set_handler(move || cancel.store(true, Ordering::Relaxed));
-    }
-    let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
-        let bar = ProgressBar::new(0);
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {wide_bar} {msg} ETA {eta}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.enable_steady_tick(Duration::from_millis(200));
-        bar
-    });
+    let cancel = super::cancel_on_ctrl_c();
+    let bar = super::progress_bar(args.quiet, 0, "{wide_bar} {msg}");
     let started = Instant::now();
     let mut events_before = 0u64;
     let mut last_sequence = 0usize;

@@ -209,23 +209,15 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
             trainer.steps_done(),
         );
     }
-    let cancel = Arc::new(AtomicBool::new(false));
-    {
-        let cancel = cancel.clone();
-        let _ = ctrlc::set_handler(move || cancel.store(true, Ordering::Relaxed));
-    }
-    let bar = (!args.quiet && std::io::stderr().is_terminal()).then(|| {
-        let bar = ProgressBar::new(trainer.total_steps());
+    let cancel = super::cancel_on_ctrl_c();
+    let bar = super::progress_bar(
+        args.quiet,
+        trainer.total_steps(),
+        "{wide_bar} {pos}/{len} {msg}",
+    );
+    if let Some(bar) = &bar {
         bar.set_position(trainer.steps_done());
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg} ETA {eta}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.enable_steady_tick(Duration::from_millis(200));
-        bar
-    });
+    }
     let started = Instant::now();
     let first = trainer.steps_done();
     let mut on_event = |event: &RunEvent| match event {
