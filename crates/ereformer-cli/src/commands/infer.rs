@@ -1,10 +1,7 @@
 //! `ereformer infer`: the main job, a recording in and one depth map per time bin out.
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
@@ -15,7 +12,6 @@ use ereformer_core::pipeline::{
     self, GroundTruthOptions, InferConfig, Offset, Progress, StreamSpec,
 };
 use ereformer_core::tensors::{Crop, Representation, TensorOptions};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::WeightsArgs;
 

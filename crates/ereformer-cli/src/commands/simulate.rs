@@ -1,16 +1,12 @@
 //! `ereformer simulate`: labelled event data (events, depth, poses) from procedural scenes,
 //! as MCAP files in MVSEC's layout.
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
 use ereformer_core::sim::{self, RosProfile, SimConfig, SimProgress, SimSummary};
-use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ProfileArg {

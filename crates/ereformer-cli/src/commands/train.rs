@@ -1,11 +1,8 @@
 //! `ereformer train`: train the network on MCAP recordings with an event topic and a depth
 //! topic, with the reference's recipe (`ereformer_core::train`).
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, Context};
 use burn::tensor::Device;
@@ -16,7 +13,6 @@ use ereformer_core::train::{
     run, Budget, DatasetConfig, Recording, RunEvent, RunOptions, TrainConfig, Trainer, TrainingSet,
 };
 use ereformer_core::weights::{init_encoder, Checkpoint};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use super::DeviceArg;
 
