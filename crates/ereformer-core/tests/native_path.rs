@@ -37,6 +37,23 @@ fn flex_device_defaults_to_native() {
 }
 
 #[test]
+fn native_path_releases_the_burn_weights() {
+    // Holding the burn network beside the native copy would double the weights' memory.
+    let mut native = engine(BackendPath::Auto);
+    let params = native.num_params();
+    assert!(native.model().is_some());
+    native.step(random([1, 3, 16, 16], 0)).unwrap();
+    assert!(native.model().is_none(), "burn weights still held");
+    assert_eq!(native.num_params(), params);
+    native.step(random([1, 3, 16, 16], 1)).unwrap();
+
+    let mut burn = engine(BackendPath::Burn);
+    burn.step(random([1, 3, 16, 16], 0)).unwrap();
+    assert!(burn.model().is_some());
+    assert_eq!(burn.num_params(), params);
+}
+
+#[test]
 fn odd_sizes_match_the_burn_path() {
     let mut native = engine(BackendPath::Native);
     let mut burn = engine(BackendPath::Burn);

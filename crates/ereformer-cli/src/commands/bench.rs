@@ -4,7 +4,6 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use ereformer_core::engine::{BackendPath, Engine, EngineConfig, LoadOptions};
@@ -173,7 +172,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     });
     let native = engine.uses_native_path();
     let config = engine.config().clone();
-    let weights_mb = engine.model().num_params() as f64 * 4.0 / (1024.0 * 1024.0);
+    let weights_mb = engine.num_params() as f64 * 4.0 / (1024.0 * 1024.0);
     let shape = [args.batch, config.in_chans, args.height, args.width];
     let mut latencies = Vec::with_capacity(args.steps);
     let mut stages = std::collections::BTreeMap::new();

@@ -9,6 +9,7 @@ use ereformer_core::model::{Ereformer, Preset};
 use ereformer_core::weights::{save_safetensors, StorageDtype};
 
 use super::convert::DtypeArg;
+use super::ShapeArgs;
 
 /// Write untrained (randomly initialised, seeded) weights for a preset as safetensors.
 #[derive(Debug, Args)]
@@ -16,6 +17,8 @@ pub struct InitArgs {
     /// Configuration preset: swin-t (the paper's), swin-s (the reference config) or tiny.
     #[arg(long, default_value = "swin-t")]
     pub preset: Preset,
+    #[command(flatten)]
+    pub shape: ShapeArgs,
     /// Input channels (3 for the reference `frame` input, 5 for `voxel:5`, ...).
     #[arg(long, default_value_t = 3)]
     pub in_chans: usize,
@@ -33,7 +36,9 @@ pub struct InitArgs {
 }
 
 pub fn run(args: InitArgs) -> anyhow::Result<()> {
-    let config = args.preset.config().with_in_chans(args.in_chans);
+    let config = args
+        .shape
+        .apply(args.preset.config().with_in_chans(args.in_chans))?;
     let (_, checkpoint) = Ereformer::initialize(&config, args.seed, &Device::flex())?;
     let dtype = match args.dtype {
         DtypeArg::F32 => StorageDtype::F32,
@@ -41,9 +46,13 @@ pub fn run(args: InitArgs) -> anyhow::Result<()> {
     };
     save_safetensors(&checkpoint, None, &args.output, dtype, args.force)?;
     eprintln!(
-        "wrote {} ({}, seed {}, {:.2} M parameters; untrained)",
+        "wrote {} ({}: embed {}, depths {:?}, heads {:?}, window {}; seed {}, {:.2} M parameters; untrained)",
         args.output.display(),
         args.preset.name(),
+        config.embed_dim,
+        config.depths,
+        config.num_heads,
+        config.window_size,
         args.seed,
         checkpoint.parameter_count() as f64 / 1e6
     );

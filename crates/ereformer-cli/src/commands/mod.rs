@@ -16,6 +16,7 @@ use anyhow::Context;
 use burn::tensor::Device;
 use clap::{Args, ValueEnum};
 use ereformer_core::engine::{Engine, LoadOptions};
+use ereformer_core::model::EreformerConfig;
 
 /// The compute backend.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -71,6 +72,61 @@ impl WeightsArgs {
         };
         Engine::load(&self.weights, &options, &device)
             .with_context(|| format!("loading weights {}", self.weights.display()))
+    }
+}
+
+/// Changes to a preset's shape, for networks other than the three named ones (e.g. a small
+/// model to train on a laptop).
+#[derive(Debug, Args)]
+pub struct ShapeArgs {
+    /// Width of the first stage (the stage widths are C, 2C, 4C, 8C).
+    #[arg(long, value_name = "C")]
+    pub embed_dim: Option<usize>,
+    /// Swin blocks per encoder stage, four values.
+    #[arg(long, value_delimiter = ',', value_name = "D1,D2,D3,D4")]
+    pub depths: Option<Vec<usize>>,
+    /// Attention heads per scale, four values; each must divide that scale's width.
+    #[arg(long, value_delimiter = ',', value_name = "H1,H2,H3,H4")]
+    pub num_heads: Option<Vec<usize>>,
+    /// Attention window side, patches.
+    #[arg(long, value_name = "N")]
+    pub window_size: Option<usize>,
+}
+
+impl ShapeArgs {
+    pub fn is_empty(&self) -> bool {
+        self.embed_dim.is_none()
+            && self.depths.is_none()
+            && self.num_heads.is_none()
+            && self.window_size.is_none()
+    }
+
+    /// `config` with these changes, checked.
+    pub fn apply(&self, mut config: EreformerConfig) -> anyhow::Result<EreformerConfig> {
+        let four = |name: &str, v: &[usize]| -> anyhow::Result<[usize; 4]> {
+            v.try_into().map_err(|_| {
+                anyhow::anyhow!(
+                    "--{name} takes four comma-separated values, got {}",
+                    v.len()
+                )
+            })
+        };
+        if let Some(c) = self.embed_dim {
+            config.embed_dim = c;
+        }
+        if let Some(d) = &self.depths {
+            config.depths = four("depths", d)?;
+        }
+        if let Some(h) = &self.num_heads {
+            config.num_heads = four("num-heads", h)?;
+        }
+        if let Some(w) = self.window_size {
+            config.window_size = w;
+        }
+        config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("invalid network shape: {e}"))?;
+        Ok(config)
     }
 }
 

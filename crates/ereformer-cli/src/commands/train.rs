@@ -14,7 +14,7 @@ use ereformer_core::train::{
 };
 use ereformer_core::weights::{init_encoder, Checkpoint};
 
-use super::DeviceArg;
+use super::{DeviceArg, ShapeArgs};
 
 /// Train EReFormer on recordings with events and ground-truth depth (e.g. from `simulate`).
 #[derive(Debug, Args)]
@@ -34,6 +34,8 @@ pub struct TrainArgs {
     /// Preset for fresh weights: swin-t, swin-s or tiny.
     #[arg(long, default_value = "tiny")]
     pub preset: Preset,
+    #[command(flatten)]
+    pub shape: ShapeArgs,
     /// Seed of the fresh weights.
     #[arg(long, default_value_t = 0)]
     pub init_seed: u64,
@@ -118,15 +120,19 @@ fn parse_size(s: &str) -> Result<(usize, usize), String> {
 /// The starting weights as a checkpoint, and the configuration they are built with.
 fn starting_point(args: &TrainArgs) -> anyhow::Result<(Checkpoint, EreformerConfig)> {
     let from_file = args.resume.as_ref().or(args.weights.as_ref());
+    if from_file.is_some() && !args.shape.is_empty() {
+        bail!("--embed-dim, --depths, --num-heads and --window-size shape fresh weights; the weights given with --weights or --resume already have a shape");
+    }
     let mut checkpoint = match from_file {
         Some(path) => {
             Checkpoint::open(path).with_context(|| format!("loading weights {}", path.display()))?
         }
         None => {
-            let config = args
-                .preset
-                .config()
-                .with_in_chans(args.representation.channels());
+            let config = args.shape.apply(
+                args.preset
+                    .config()
+                    .with_in_chans(args.representation.channels()),
+            )?;
             Ereformer::initialize(&config, args.init_seed, &Device::flex())?.1
         }
     };

@@ -12,6 +12,7 @@ use std::sync::OnceLock;
 use crate::model::cpu::{CpuNetwork, CpuResolution, CpuState, CpuTrace, Workspace};
 use crate::model::{Ereformer, EreformerConfig, RecurrentState, Resolution, Trace};
 use crate::weights::{Checkpoint, WeightsError};
+use burn::module::Module;
 
 /// What can stop a step.
 #[derive(Debug, thiserror::Error)]
@@ -91,7 +92,10 @@ pub struct NativeStats {
 
 /// A loaded network with its carried state and the per-size tables it last ran at.
 pub struct Engine {
-    model: Ereformer,
+    /// The burn network; released once the native path has copied its weights (holding both
+    /// would double the weights' memory).
+    model: Option<Ereformer>,
+    num_params: usize,
     config: EreformerConfig,
     device: Device,
     settings: EngineConfig,
@@ -111,7 +115,8 @@ impl Engine {
     pub fn new(mut model: Ereformer, config: EreformerConfig, device: Device) -> Self {
         model.cache_biases();
         Self {
-            model,
+            num_params: model.num_params(),
+            model: Some(model),
             config,
             device,
             settings: EngineConfig::default(),
@@ -161,8 +166,25 @@ impl Engine {
         &self.device
     }
 
-    pub fn model(&self) -> &Ereformer {
-        &self.model
+    /// The burn network, unless the native path has taken over its weights (after the first
+    /// step on the native path).
+    pub fn model(&self) -> Option<&Ereformer> {
+        self.model.as_ref()
+    }
+
+    /// Number of parameters of the network.
+    pub fn num_params(&self) -> usize {
+        self.num_params
+    }
+
+    fn burn_model(&self) -> Result<&Ereformer, EngineError> {
+        self.model.as_ref().ok_or_else(|| {
+            EngineError::State(
+                "the burn network was released when the native path took over its weights; \
+                 choose the backend path before the first step"
+                    .into(),
+            )
+        })
     }
 
     /// Steps run since the last reset.
@@ -368,14 +390,20 @@ impl Engine {
             }
         }
         if self.uses_native_path() {
+            if self.native.is_none() {
+                let runtime = NativeRuntime::new(self.burn_model()?);
+                self.native = Some(Box::new(runtime));
+                self.model = None;
+            }
             let native = self
                 .native
-                .get_or_insert_with(|| Box::new(NativeRuntime::new(&self.model)));
+                .as_mut()
+                .ok_or_else(|| EngineError::State("no native runtime".into()))?;
             if native.resolution.as_ref().map(|r| (r.height, r.width)) != Some((h, w)) {
                 native.resolution = Some(native.net.resolution(h, w));
             }
         } else if self.resolution.as_ref().map(|r| (r.height, r.width)) != Some((h, w)) {
-            self.resolution = Some(self.model.resolution(h, w));
+            self.resolution = Some(self.burn_model()?.resolution(h, w));
         }
         Ok(())
     }
@@ -415,7 +443,7 @@ impl Engine {
                 .resolution
                 .as_ref()
                 .ok_or_else(|| EngineError::State("no resolution".into()))?;
-            let (depth, state) = self.model.forward(input, &state, resolution, trace);
+            let (depth, state) = self.burn_model()?.forward(input, &state, resolution, trace);
             self.set_carried(Carried::Burn(state));
             depth
         };
