@@ -1,17 +1,17 @@
 //! `ereformer eval` end to end: the golden `tiny_events` prediction and target written as
 //! `test.py` writes them, scored by the binary, against the reference's metrics.
 
-use std::path::{Path, PathBuf};
+#[path = "../../ereformer-core/tests/common/mod.rs"]
+mod common;
+
+use std::path::Path;
 use std::process::Command;
 
 use ndarray::{Array3, Axis};
 use ndarray_npy::WriteNpyExt;
 use safetensors::SafeTensors;
 
-// Shared with the other golden tests once a common helper lands.
-fn shared_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
-}
+use common::{shared_dir, TrainingMcap};
 
 fn golden() -> (Array3<f32>, Array3<f32>, serde_json::Value) {
     let path = shared_dir().join("golden/tiny_events.safetensors");
@@ -108,4 +108,78 @@ fn bad_inputs_fail_with_a_message() {
     let out = ereformer(&["eval", "--pred", p, "--target", missing.to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("missing"));
+}
+
+#[test]
+fn constant_baseline_from_training_recordings() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train, val) = (dir.path().join("train.mcap"), dir.path().join("val.mcap"));
+    let recording = |frames| TrainingMcap {
+        frames,
+        height: 4,
+        width: 6,
+        t0_ns: 1_600_000_000_000_000_000,
+        period_ns: 50_000_000,
+    };
+    recording(3).write(&train);
+    recording(2).write(&val);
+    let out = ereformer(&[
+        "eval",
+        "--pred",
+        val.to_str().unwrap(),
+        "--target",
+        val.to_str().unwrap(),
+        "--baseline-from",
+        train.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // Training depth is 2 + x + k m (x < 6, k < 3) but for one NaN pixel per map.
+    let norm = ereformer_core::depth::DepthNormalization::default();
+    let values: Vec<f64> = (0..3)
+        .flat_map(|k| recording(3).depth(k).into_iter().filter(|d| !d.is_nan()))
+        .map(|d| norm.to_normalized(d) as f64)
+        .collect();
+    let mean = values.iter().sum::<f64>() / values.len() as f64;
+    let baseline = &json["baseline"];
+    let c = baseline["constant_normalized"].as_f64().unwrap();
+    assert!((c - mean).abs() < 1e-6, "{c} vs {mean}");
+    assert_eq!(baseline["metrics"]["frames"], 2);
+    let constant_abs_rel = baseline["metrics"]["abs_rel_diff"].as_f64().unwrap();
+    assert!(constant_abs_rel > 0.05, "{constant_abs_rel}");
+    assert!(json["abs_rel_diff"].as_f64().unwrap() < 1e-4);
+
+    // The table says how far below the constant the prediction is.
+    let text = ereformer(&[
+        "eval",
+        "--pred",
+        val.to_str().unwrap(),
+        "--target",
+        val.to_str().unwrap(),
+        "--baseline",
+        "0.5",
+    ]);
+    assert!(text.status.success());
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("constant baseline: 0.500000"), "{text}");
+    assert!(
+        text.contains("against the constant: abs_rel_diff"),
+        "{text}"
+    );
+    // Out of range is refused.
+    let bad = ereformer(&[
+        "eval",
+        "--pred",
+        val.to_str().unwrap(),
+        "--target",
+        val.to_str().unwrap(),
+        "--baseline",
+        "3",
+    ]);
+    assert!(!bad.status.success());
 }

@@ -12,6 +12,99 @@ fn ereformer() -> Command {
     Command::new(env!("CARGO_BIN_EXE_ereformer"))
 }
 
+/// The model configuration a safetensors file carries in its metadata.
+fn model_config(path: &std::path::Path) -> serde_json::Value {
+    let bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let config: serde_json::Value =
+        serde_json::from_str(header["__metadata__"]["config"].as_str().unwrap()).unwrap();
+    config["model"].clone()
+}
+
+#[test]
+fn shape_options_are_checked_and_only_shape_fresh_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("w.safetensors");
+    let bad = ereformer()
+        .args([
+            "init",
+            "--preset",
+            "tiny",
+            "--embed-dim",
+            "8",
+            "--num-heads",
+            "3,2,2,4",
+        ])
+        .args(["-o", weights.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let msg = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        msg.contains("not divisible") && msg.contains("stage 0"),
+        "{msg}"
+    );
+    let three = ereformer()
+        .args(["init", "--preset", "tiny", "--depths", "2,2,2"])
+        .args(["-o", weights.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!three.status.success());
+    assert!(String::from_utf8_lossy(&three.stderr).contains("four"));
+    assert!(!weights.exists(), "nothing written on a bad shape");
+
+    let ok = ereformer()
+        .args([
+            "init",
+            "--preset",
+            "tiny",
+            "--embed-dim",
+            "8",
+            "--depths",
+            "1,1,2,1",
+        ])
+        .args(["--num-heads", "1,2,2,4", "-o", weights.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let model = model_config(&weights);
+    assert_eq!(model["embed_dim"], 8, "{model}");
+    assert_eq!(model["depth"], serde_json::json!([1, 1, 2, 1]), "{model}");
+
+    // Weights from a file already have a shape.
+    let data = dir.path().join("seq.mcap");
+    TrainingMcap {
+        frames: 3,
+        height: 32,
+        width: 48,
+        t0_ns: 1_600_000_000_000_000_000,
+        period_ns: 50_000_000,
+    }
+    .write(&data);
+    let clash = ereformer()
+        .args([
+            "train",
+            data.to_str().unwrap(),
+            "--weights",
+            weights.to_str().unwrap(),
+        ])
+        .args([
+            "--embed-dim",
+            "16",
+            "-o",
+            dir.path().join("run").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!clash.status.success());
+    assert!(String::from_utf8_lossy(&clash.stderr).contains("already have a shape"));
+}
+
 #[test]
 fn two_steps_write_a_loadable_checkpoint_and_a_log() {
     let dir = tempfile::tempdir().unwrap();
@@ -37,6 +130,11 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
             out.to_str().unwrap(),
             "--preset",
             "tiny",
+            // A shape of its own: 8 wide, heads 1,2,2,4.
+            "--embed-dim",
+            "8",
+            "--num-heads",
+            "1,2,2,4",
             "--steps",
             "2",
         ])
@@ -73,10 +171,31 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
         .collect();
     let steps = lines.iter().filter(|l| l["event"] == "step").count();
     assert_eq!(steps, 2);
-    assert!(lines.iter().any(|l| l["event"] == "validation"
-        && l["metrics"]["abs_rel_diff"]
+    let validation = lines
+        .iter()
+        .find(|l| l["event"] == "validation")
+        .expect("a validation line");
+    assert!(validation["metrics"]["abs_rel_diff"]
+        .as_f64()
+        .is_some_and(f64::is_finite));
+    // Beside it, the training set's mean log depth as a constant prediction.
+    let baseline = &validation["metrics"]["baseline"];
+    assert!(
+        baseline["metrics"]["abs_rel_diff"]
             .as_f64()
-            .is_some_and(f64::is_finite)));
+            .is_some_and(f64::is_finite),
+        "{validation}"
+    );
+    let c = baseline["constant_normalized"].as_f64().unwrap();
+    assert!(c > 0.0 && c < 1.0, "{c}");
+    // The checkpoint has the asked-for shape.
+    let model = model_config(&ckpt);
+    assert_eq!(model["embed_dim"], 8, "{model}");
+    assert_eq!(
+        model["num_heads"],
+        serde_json::json!([1, 2, 2, 4]),
+        "{model}"
+    );
     // The checkpoint is an ordinary weights file.
     let depth = dir.path().join("depth");
     let status = ereformer()

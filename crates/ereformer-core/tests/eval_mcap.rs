@@ -6,7 +6,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use ereformer_core::depth::DepthFrame;
-use ereformer_core::eval::inputs::{evaluate_mcaps, pair_by_stamp, McapPairing, MVSEC_DEPTH_TOPIC};
+use ereformer_core::eval::inputs::{
+    evaluate_mcaps, mean_normalized_depth, pair_by_stamp, McapPairing, MVSEC_DEPTH_TOPIC,
+};
 use ereformer_core::eval::{EvalConfig, EvalError, Evaluator, Units};
 use ereformer_core::output::{create, DepthUnits, DepthWriter, OutputConfig, OutputFormat};
 use ndarray::Array2;
@@ -197,4 +199,59 @@ fn cut_off_ground_truth_is_evaluated_up_to_the_cut() {
         out.target_count
     );
     assert_eq!(out.paired, out.target_count);
+}
+
+#[test]
+fn mean_normalized_depth_over_files_and_baseline_through_mcap() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
+    write_ground_truth(&a, 3);
+    write_ground_truth(&b, 2);
+    let norm = ereformer_core::depth::DepthNormalization::default();
+    // By hand: every non-NaN target of both files (all are under 80 m), normalised.
+    let mut values = Vec::new();
+    for n in [3u64, 2] {
+        for k in 0..n {
+            values.extend(
+                target(k)
+                    .iter()
+                    .filter(|d| !d.is_nan())
+                    .map(|&d| norm.to_normalized(d) as f64),
+            );
+        }
+    }
+    let want = values.iter().sum::<f64>() / values.len() as f64;
+    let mean = mean_normalized_depth(&[a.clone(), b.clone()], None, &norm).unwrap();
+    assert_eq!((mean.maps, mean.pixels), (5, values.len() as u64));
+    assert!(
+        (mean.normalized as f64 - want).abs() < 1e-6,
+        "{} vs {want}",
+        mean.normalized
+    );
+
+    // The baseline of an MCAP evaluation is that constant scored on the paired frames.
+    let config = EvalConfig {
+        constant_baseline: Some(mean.normalized),
+        ..EvalConfig::default()
+    };
+    let out = evaluate_mcaps(&a, &a, &McapPairing::default(), config).unwrap();
+    let baseline = out.metrics.baseline.clone().expect("baseline");
+    let mut by_hand = Evaluator::new(EvalConfig {
+        units: Units::Metres,
+        ..EvalConfig::default()
+    });
+    for k in 0..3 {
+        let constant = Array2::from_elem((5, 7), norm.to_metres(mean.normalized));
+        by_hand
+            .add_frame(constant.view(), target(k).view())
+            .unwrap();
+    }
+    assert_eq!(baseline.metrics, by_hand.finish());
+    assert!(out.metrics.get("abs_rel_diff").unwrap() < 1e-4);
+
+    // A file without depth is a clear error naming it.
+    let events_only = dir.path().join("none.mcap");
+    std::fs::write(&events_only, b"not an mcap").unwrap();
+    let err = mean_normalized_depth(&[events_only], None, &norm).unwrap_err();
+    assert!(err.to_string().contains("none.mcap"), "{err}");
 }

@@ -720,7 +720,7 @@ fn build_tensor<'py>(
 
 /// The reference metrics of `[N, H, W]` predictions against targets, as `eval --json`.
 #[pyfunction]
-#[pyo3(signature = (pred, target, clip_distance=80.0, reg_factor=3.70378, units="normalized", crop_ymax=None, skip_empty=false))]
+#[pyo3(signature = (pred, target, clip_distance=80.0, reg_factor=3.70378, units="normalized", crop_ymax=None, skip_empty=false, constant_baseline=None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     py: Python<'_>,
@@ -731,6 +731,7 @@ fn evaluate(
     units: &str,
     crop_ymax: Option<usize>,
     skip_empty: bool,
+    constant_baseline: Option<f32>,
 ) -> PyResult<String> {
     let units = match units {
         "normalized" | "normalised" => Units::Normalized,
@@ -751,6 +752,7 @@ fn evaluate(
         } else {
             EmptyMask::Nan
         },
+        constant_baseline,
     };
     let (pred, target) = (pred.as_array(), target.as_array());
     compute(py, move || {

@@ -93,6 +93,20 @@ def test_metrics_match_the_reference(tiny_events):
     assert one["frames"] == 1
 
 
+def test_constant_baseline_is_scored_beside_the_prediction(tiny_events):
+    tensors, _ = tiny_events
+    pred, target = tensors["depth.pred"], tensors["depth.target"]
+    got = ereformer.evaluate(pred, target, constant_baseline=0.4)
+    assert {k: v for k, v in got.items() if k != "baseline"} == ereformer.evaluate(pred, target)
+    baseline = got["baseline"]
+    assert baseline["constant_normalized"] == pytest.approx(0.4)
+    assert baseline["constant_m"] == pytest.approx(80.0 * np.exp(3.70378 * (0.4 - 1.0)), rel=1e-5)
+    by_hand = ereformer.evaluate(np.full_like(pred, 0.4), target)
+    for name, value in by_hand.items():
+        other = baseline["metrics"][name]
+        assert (np.isnan(value) and np.isnan(other)) or other == pytest.approx(value, rel=1e-9), name
+
+
 def test_metrics_errors():
     a = np.zeros((2, 4, 5), np.float32)
     with pytest.raises(ereformer.EvalError):

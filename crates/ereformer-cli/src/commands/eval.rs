@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
-use ereformer_core::eval::inputs::{evaluate_mcaps, evaluate_npy_folders, McapPairing};
+use ereformer_core::eval::inputs::{
+    evaluate_mcaps, evaluate_npy_folders, mean_normalized_depth, McapPairing,
+};
 use ereformer_core::eval::{EmptyMask, EvalConfig, Units};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -48,6 +50,13 @@ pub struct EvalArgs {
     /// MCAP: largest stamp difference, in ms, for a prediction to pair with a target.
     #[arg(long, default_value_t = 10.0)]
     tolerance_ms: f64,
+    /// Also score the best constant: the mean normalised log depth of these recordings' depth
+    /// topics (e.g. the training set), predicted at every pixel of the same frames.
+    #[arg(long, value_name = "MCAP", num_args = 1.., conflicts_with = "baseline")]
+    baseline_from: Vec<PathBuf>,
+    /// Also score this constant normalised log depth at every pixel of the same frames.
+    #[arg(long, value_name = "NORMALISED")]
+    baseline: Option<f32>,
     /// MCAP: prediction depth topic (default: the only depth image topic).
     #[arg(long)]
     pred_topic: Option<String>,
@@ -65,7 +74,7 @@ fn is_mcap(path: &Path) -> bool {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let config = EvalConfig {
+    let mut config = EvalConfig {
         clip_distance: args.clip_distance,
         reg_factor: args.reg_factor,
         units: match args.units {
@@ -78,7 +87,32 @@ pub fn run(args: EvalArgs) -> Result<()> {
         } else {
             EmptyMask::Nan
         },
+        constant_baseline: None,
     };
+    if let Some(c) = args.baseline {
+        if !(0.0..=1.0).contains(&c) {
+            bail!("--baseline is normalised log depth in [0, 1], got {c}");
+        }
+        config.constant_baseline = Some(c);
+    }
+    if !args.baseline_from.is_empty() {
+        let mean = mean_normalized_depth(
+            &args.baseline_from,
+            args.target_topic.as_deref(),
+            &config.normalization(),
+        )
+        .context("averaging the --baseline-from depth")?;
+        if !args.json {
+            println!(
+                "baseline: mean normalised log depth {:.6} ({:.3} m) over {} pixels of {} maps",
+                mean.normalized,
+                config.normalization().to_metres(mean.normalized),
+                mean.pixels,
+                mean.maps
+            );
+        }
+        config.constant_baseline = Some(mean.normalized);
+    }
     for (flag, path) in [("--pred", &args.pred), ("--target", &args.target)] {
         if !path.exists() {
             bail!("{flag} {}: no such file or folder", path.display());

@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use burn::tensor::Device;
 use clap::Args;
+use ereformer_core::eval::Metrics;
 use ereformer_core::model::{Ereformer, EreformerConfig, Preset};
 use ereformer_core::tensors::Representation;
 use ereformer_core::train::{
@@ -240,17 +241,20 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
             loss,
             metrics,
         } => {
-            let get = |k: &str| {
-                metrics
-                    .iter()
-                    .find(|(n, _)| n == k)
-                    .map_or(f64::NAN, |(_, v)| *v)
-            };
-            let line = format!(
+            let get = |m: &Metrics, k: &str| m.get(k).unwrap_or(f64::NAN);
+            let mut line = format!(
                 "validation at step {step}: loss {loss:.4}, abs_rel {:.4}, δ<1.25 {:.4}",
-                get("abs_rel_diff"),
-                get("threshold_delta_1.25")
+                get(metrics, "abs_rel_diff"),
+                get(metrics, "threshold_delta_1.25")
             );
+            if let Some(b) = &metrics.baseline {
+                line += &format!(
+                    " (constant {:.2} m: abs_rel {:.4}, δ<1.25 {:.4})",
+                    b.metres,
+                    get(&b.metrics, "abs_rel_diff"),
+                    get(&b.metrics, "threshold_delta_1.25")
+                );
+            }
             match &bar {
                 Some(bar) => bar.println(line),
                 None if !args.quiet => eprintln!("{line}"),

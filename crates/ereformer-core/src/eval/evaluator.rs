@@ -1,9 +1,9 @@
 //! The accumulator: per-frame conversion and masks (`evaluation.md` §2), equal-weight average
 //! over frames (§4).
 
-use ndarray::{s, ArrayView2};
+use ndarray::{s, Array2, ArrayView2};
 
-use super::metrics::{GroupMetrics, Metrics, CUTOFFS_M};
+use super::metrics::{Baseline, GroupMetrics, Metrics, CUTOFFS_M};
 use super::{EmptyMask, EvalConfig, EvalError, Units};
 use crate::depth::DepthNormalization;
 
@@ -16,17 +16,26 @@ pub struct Evaluator {
     /// Per group: sum of per-frame values and frames that contributed (for [`EmptyMask::Skip`]).
     sums: [GroupMetrics; 4],
     counts: [usize; 4],
+    /// Scores the constant of [`EvalConfig::constant_baseline`] on the same frames.
+    baseline: Option<Box<Evaluator>>,
 }
 
 impl Evaluator {
     pub fn new(config: EvalConfig) -> Self {
         let norm = config.normalization();
+        let baseline = config.constant_baseline.map(|_| {
+            Box::new(Evaluator::new(EvalConfig {
+                constant_baseline: None,
+                ..config.clone()
+            }))
+        });
         Self {
             config,
             norm,
             frames: 0,
             sums: [GroupMetrics::ZERO; 4],
             counts: [0; 4],
+            baseline,
         }
     }
 
@@ -46,6 +55,13 @@ impl Evaluator {
         target: ArrayView2<f32>,
     ) -> Result<(), EvalError> {
         let groups = self.frame_metrics(pred, target)?;
+        if let (Some(baseline), Some(c)) = (&mut self.baseline, self.config.constant_baseline) {
+            let value = match self.config.units {
+                Units::Normalized => c,
+                Units::Metres => self.norm.to_metres(c),
+            };
+            baseline.add_frame(Array2::from_elem(pred.dim(), value).view(), target)?;
+        }
         for (k, g) in groups.iter().enumerate() {
             let empty = g.0.iter().all(|v| v.is_nan());
             if empty && self.config.empty_mask == EmptyMask::Skip {
@@ -130,6 +146,15 @@ impl Evaluator {
             frames: self.frames,
             all: avg(0),
             cutoff: [avg(1), avg(2), avg(3)],
+            baseline: self.baseline.map(|b| {
+                Box::new(Baseline {
+                    normalized: self.config.constant_baseline.unwrap_or(f32::NAN),
+                    metres: self
+                        .norm
+                        .to_metres(self.config.constant_baseline.unwrap_or(f32::NAN)),
+                    metrics: b.finish(),
+                })
+            }),
         }
     }
 }
@@ -177,6 +202,62 @@ mod tests {
         let m = ev.finish();
         assert_eq!(m.get("10_abs_rel_diff"), Some(0.0));
         assert_eq!(m.frames, 2);
+    }
+
+    #[test]
+    fn constant_baseline_scores_the_constant_on_the_same_frames() {
+        let norm = DepthNormalization::default();
+        let target = Array2::from_shape_vec(
+            (2, 3),
+            [4.0, 8.0, 30.0, f32::NAN, 90.0, 2.5]
+                .map(|d| norm.to_normalized(d))
+                .to_vec(),
+        )
+        .unwrap();
+        let pred = Array2::from_elem((2, 3), norm.to_normalized(10.0));
+        let c = 0.6f32;
+        let mut with = Evaluator::new(EvalConfig {
+            constant_baseline: Some(c),
+            ..EvalConfig::default()
+        });
+        with.add_frame(pred.view(), target.view()).unwrap();
+        with.add_frame(target.view(), target.view()).unwrap();
+        let m = with.finish();
+        // The prediction's own figures do not change.
+        let mut plain = Evaluator::new(EvalConfig::default());
+        plain.add_frame(pred.view(), target.view()).unwrap();
+        plain.add_frame(target.view(), target.view()).unwrap();
+        let plain = plain.finish();
+        assert_eq!(m.all, plain.all);
+        // The baseline is the constant map scored on the same two frames.
+        let constant = Array2::from_elem((2, 3), c);
+        let mut by_hand = Evaluator::new(EvalConfig::default());
+        by_hand.add_frame(constant.view(), target.view()).unwrap();
+        by_hand.add_frame(constant.view(), target.view()).unwrap();
+        let b = m.baseline.as_ref().expect("baseline scored");
+        assert_eq!(b.metrics, by_hand.finish());
+        assert_eq!(b.normalized, c);
+        assert_eq!(b.metres, norm.to_metres(c));
+        let gain = b.improvement(&m, "abs_rel_diff").unwrap();
+        let expect = 1.0 - m.get("abs_rel_diff").unwrap() / b.metrics.get("abs_rel_diff").unwrap();
+        assert!((gain - expect).abs() < 1e-12 && gain > 0.0, "{gain}");
+        // Metric maps take the constant in metres.
+        let metres = target.mapv(|n| norm.to_metres(n));
+        let mut ev = Evaluator::new(EvalConfig {
+            units: Units::Metres,
+            constant_baseline: Some(c),
+            ..EvalConfig::default()
+        });
+        ev.add_frame(metres.view(), metres.view()).unwrap();
+        ev.add_frame(metres.view(), metres.view()).unwrap();
+        let bm = ev.finish().baseline.unwrap().metrics;
+        assert!(
+            (bm.get("abs_rel_diff").unwrap() - b.metrics.get("abs_rel_diff").unwrap()).abs() < 1e-4
+        );
+        // JSON carries it under `baseline`.
+        let json = serde_json::to_value(&m).unwrap();
+        assert_eq!(json["baseline"]["metrics"]["frames"], 2);
+        assert!(json["baseline"]["constant_m"].as_f64().is_some());
     }
 
     #[test]

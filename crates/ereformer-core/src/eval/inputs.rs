@@ -17,6 +17,7 @@ use ndarray_npy::ReadNpyExt;
 
 use super::{EvalConfig, EvalError, Evaluator, Metrics, Units};
 use crate::depth::image_msg::{decode_cdr, decode_ros1, ImageMsg};
+use crate::depth::DepthNormalization;
 
 /// Reads one depth map: float32 or float64, `[H, W]` or `[1, H, W]` (how `test.py` saves it).
 pub fn read_npy_map(path: &Path) -> Result<Array2<f32>, EvalError> {
@@ -354,6 +355,72 @@ pub fn read_depth_maps(path: &Path, topic: &str) -> Result<Vec<(u64, Array2<f32>
         maps.push((stamp, depth_of(path, &msg)?));
     }
     Ok(maps)
+}
+
+/// The mean normalised log depth of some depth maps, over the pixels the metrics count.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeanDepth {
+    /// Mean normalised log depth (what [`EvalConfig::constant_baseline`] takes).
+    pub normalized: f32,
+    /// Pixels averaged.
+    pub pixels: u64,
+    /// Maps read.
+    pub maps: usize,
+}
+
+/// The mean normalised log depth over every valid pixel (the metrics' mask: not NaN, below the
+/// clip distance) of every depth map of `paths` (each file's depth topic, chosen as
+/// [`scan_depth_topic`] does), streamed. The best constant prediction of a training set in
+/// log depth, and the baseline a network trained on it must beat.
+pub fn mean_normalized_depth(
+    paths: &[PathBuf],
+    topic: Option<&str>,
+    norm: &DepthNormalization,
+) -> Result<MeanDepth, EvalError> {
+    let mut accumulator = MeanDepthAccumulator::default();
+    for path in paths {
+        let found = scan_depth_topic(path, topic)?;
+        let mut maps = DepthTopicReader::open(path, &found.topic)?;
+        for j in 0..found.stamps_ns.len() {
+            accumulator.add(maps.get(j)?.iter().copied(), norm);
+        }
+    }
+    accumulator.finish().ok_or_else(|| EvalError::Mcap {
+        path: paths.first().cloned().unwrap_or_default(),
+        reason: "no valid depth pixel to average".into(),
+    })
+}
+
+/// Sums of [`mean_normalized_depth`] (also used on a training set held in memory).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct MeanDepthAccumulator {
+    sum: f64,
+    pixels: u64,
+    maps: usize,
+}
+
+impl MeanDepthAccumulator {
+    /// Adds one map of depths in metres.
+    pub fn add(&mut self, metres: impl Iterator<Item = f32>, norm: &DepthNormalization) {
+        for d in metres {
+            let n = norm.to_normalized(d);
+            // The evaluator's mask for normalised targets: not NaN and below 1 (spec §2).
+            if n < 1.0 {
+                self.sum += n as f64;
+                self.pixels += 1;
+            }
+        }
+        self.maps += 1;
+    }
+
+    /// The mean, or `None` without a valid pixel.
+    pub fn finish(&self) -> Option<MeanDepth> {
+        (self.pixels > 0).then(|| MeanDepth {
+            normalized: (self.sum / self.pixels as f64) as f32,
+            pixels: self.pixels,
+            maps: self.maps,
+        })
+    }
 }
 
 /// Stamps sorted for nearest-stamp look-ups ([`pair_by_stamp`], ground-truth panels of `infer`).

@@ -157,6 +157,27 @@ pub struct Metrics {
     pub all: GroupMetrics,
     /// Valid pixels with target below 10, 20 and 30 m ([`CUTOFFS_M`]).
     pub cutoff: [GroupMetrics; 3],
+    /// The constant prediction's metrics on the same frames, when one was asked for
+    /// ([`super::EvalConfig::constant_baseline`]).
+    pub baseline: Option<Box<Baseline>>,
+}
+
+/// A constant prediction scored beside the real one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Baseline {
+    /// The constant, normalised log depth.
+    pub normalized: f32,
+    /// The same, metres.
+    pub metres: f32,
+    pub metrics: Metrics,
+}
+
+impl Baseline {
+    /// `1 − metric / baseline metric`: how much lower (better) the prediction's value is, as a
+    /// fraction of the constant's (0.3 = 30 % lower).
+    pub fn improvement(&self, prediction: &Metrics, name: &str) -> Option<f64> {
+        Some(1.0 - prediction.get(name)? / self.metrics.get(name)?)
+    }
 }
 
 impl Metrics {
@@ -203,6 +224,16 @@ impl Serialize for Metrics {
         for (k, v) in &entries {
             map.serialize_entry(k, &(v.is_finite().then_some(*v)))?;
         }
+        if let Some(b) = &self.baseline {
+            map.serialize_entry(
+                "baseline",
+                &serde_json::json!({
+                    "constant_normalized": b.normalized,
+                    "constant_m": b.metres,
+                    "metrics": serde_json::to_value(&b.metrics).map_err(serde::ser::Error::custom)?,
+                }),
+            )?;
+        }
         map.end()
     }
 }
@@ -225,6 +256,22 @@ impl fmt::Display for Metrics {
                 write!(f, "{:>12.6}", g.get(m))?;
             }
             writeln!(f)?;
+        }
+        if let Some(b) = &self.baseline {
+            writeln!(
+                f,
+                "\nconstant baseline: {:.6} normalised ({:.3} m) at every pixel",
+                b.normalized, b.metres
+            )?;
+            write!(f, "{}", b.metrics)?;
+            let abs_rel = b.improvement(self, "abs_rel_diff").unwrap_or(f64::NAN);
+            writeln!(
+                f,
+                "\nagainst the constant: abs_rel_diff {:.1} % lower, δ<1.25 {:.4} against {:.4}",
+                100.0 * abs_rel,
+                self.all.get(Metric::ThresholdDelta1),
+                b.metrics.all.get(Metric::ThresholdDelta1)
+            )?;
         }
         Ok(())
     }
@@ -276,6 +323,7 @@ mod tests {
                 GroupMetrics([1.0; 14]),
                 GroupMetrics::NAN,
             ],
+            baseline: None,
         };
         let e = m.entries();
         assert_eq!(e.len(), 56);

@@ -23,7 +23,7 @@ pub mod inputs;
 mod metrics;
 
 pub use evaluator::Evaluator;
-pub use metrics::{GroupMetrics, Metric, Metrics, CUTOFFS_M};
+pub use metrics::{Baseline, GroupMetrics, Metric, Metrics, CUTOFFS_M};
 
 use std::path::PathBuf;
 
@@ -66,6 +66,10 @@ pub struct EvalConfig {
     /// nothing to 224- or 260-row maps). `None` keeps every row.
     pub crop_ymax: Option<usize>,
     pub empty_mask: EmptyMask,
+    /// Also score a constant prediction of this normalised log depth at every pixel, on the
+    /// same frames and masks: the reference point a trained network has to beat (usually the
+    /// training set's mean log depth, [`inputs::mean_normalized_depth`]).
+    pub constant_baseline: Option<f32>,
 }
 
 impl Default for EvalConfig {
@@ -76,6 +80,7 @@ impl Default for EvalConfig {
             units: Units::Normalized,
             crop_ymax: None,
             empty_mask: EmptyMask::Nan,
+            constant_baseline: None,
         }
     }
 }

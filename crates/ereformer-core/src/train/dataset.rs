@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use super::TrainError;
 use crate::binning::{Binner, BinningConfig, BinningMode};
 use crate::depth::DepthNormalization;
-use crate::eval::inputs::{read_depth_maps, scan_depth_topic};
+use crate::eval::inputs::{read_depth_maps, scan_depth_topic, MeanDepthAccumulator};
 use crate::events::{EventReader, ReaderOptions};
 use crate::tensors::{Representation, TensorBuilder, TensorOptions};
 
@@ -247,6 +247,16 @@ impl TrainingSet {
     }
 
     /// Draws the transformation of one sequence.
+    /// The mean normalised log depth of every valid ground-truth pixel (the best constant
+    /// prediction in log depth; `None` without a valid pixel).
+    pub fn mean_normalized_depth(&self) -> Option<f32> {
+        let mut acc = MeanDepthAccumulator::default();
+        for item in self.recordings.iter().flat_map(|r| &r.items) {
+            acc.add(item.depth_m.iter().copied(), &self.config.normalization);
+        }
+        acc.finish().map(|m| m.normalized)
+    }
+
     pub fn augmentation(&self, seq: SequenceRef, rng: &mut ChaCha8Rng) -> Augmentation {
         let c = &self.config;
         let scale = c.scales[rng.random_range(0..c.scales.len())];

@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use super::dataset::Recording;
 use super::trainer::{StepStats, Trainer};
 use super::TrainError;
+use crate::eval::Metrics;
 
 /// Intervals and places of a run.
 #[derive(Debug, Clone)]
@@ -27,10 +28,12 @@ pub struct RunOptions {
 #[derive(Debug, Clone)]
 pub enum RunEvent {
     Step(StepStats),
+    /// `metrics` carries the constant baseline (the training set's mean log depth) beside the
+    /// network's own figures.
     Validation {
         step: u64,
         loss: f64,
-        metrics: Vec<(String, f64)>,
+        metrics: Metrics,
     },
     Checkpoint(PathBuf),
 }
@@ -70,11 +73,7 @@ pub fn run(
                 loss,
                 metrics,
             } => {
-                let m: serde_json::Map<String, serde_json::Value> = metrics
-                    .iter()
-                    .map(|(k, v)| (k.clone(), serde_json::json!(v)))
-                    .collect();
-                serde_json::json!({ "event": "validation", "step": step, "loss": loss, "metrics": m })
+                serde_json::json!({ "event": "validation", "step": step, "loss": loss, "metrics": metrics })
             }
             RunEvent::Checkpoint(p) => {
                 serde_json::json!({ "event": "checkpoint", "step": trainer_step_of(p), "path": p })
@@ -98,7 +97,7 @@ pub fn run(
                 RunEvent::Validation {
                     step: done,
                     loss: v.loss,
-                    metrics: v.metrics.entries(),
+                    metrics: v.metrics,
                 },
                 &mut log,
             )?;

@@ -45,6 +45,8 @@ pub struct Trainer {
     pub(super) device: Device,
     pub(super) step: u64,
     schedule: OneCycle,
+    /// The training set's mean normalised log depth: the constant validation compares against.
+    mean_depth: Option<f32>,
 }
 
 impl Trainer {
@@ -94,7 +96,9 @@ impl Trainer {
             .with_weight_decay(config.weight_decay as f32)
             .with_amsgrad(config.amsgrad)
             .init();
+        let mean_depth = data.mean_normalized_depth();
         Ok(Self {
+            mean_depth,
             model,
             model_config,
             optim,
@@ -108,6 +112,12 @@ impl Trainer {
 
     pub fn model(&self) -> &Ereformer {
         &self.model
+    }
+
+    /// The training set's mean normalised log depth over valid pixels (`None` without any),
+    /// scored as a constant prediction beside every validation.
+    pub fn mean_normalized_depth(&self) -> Option<f32> {
+        self.mean_depth
     }
 
     pub fn model_config(&self) -> &EreformerConfig {
@@ -209,6 +219,7 @@ impl Trainer {
             reg_factor: norm.reg_factor,
             units: Units::Normalized,
             empty_mask: EmptyMask::Skip,
+            constant_baseline: self.mean_depth,
             ..EvalConfig::default()
         });
         let mut loss_sum = 0.0;

@@ -131,6 +131,7 @@ def evaluate(
     units: str = "normalized",
     crop_ymax: Optional[int] = None,
     skip_empty: bool = False,
+    constant_baseline: Optional[float] = None,
 ) -> str: ...
 def to_metres(depth: _F32, clip_distance: float = 80.0, reg_factor: float = 3.70378) -> _F32: ...
 def infer(

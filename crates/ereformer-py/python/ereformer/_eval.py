@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Dict, Optional, Union
+from typing import Any, Dict, Optional
 
 import numpy as np
 import numpy.typing as npt
@@ -35,7 +35,8 @@ def evaluate(
     units: str = "normalized",
     crop_ymax: Optional[int] = None,
     skip_empty: bool = False,
-) -> Dict[str, Union[int, float]]:
+    constant_baseline: Optional[float] = None,
+) -> Dict[str, Any]:
     """Scores predictions against targets with the reference's ``evaluation.py`` metrics.
 
     ``pred`` and ``target`` are ``[H, W]``, ``[N, H, W]`` or ``[N, 1, H, W]``: normalised log
@@ -44,6 +45,10 @@ def evaluate(
     leading underscore (``abs_rel_diff``, ..., ``30_threshold_delta_1.25^3``), each the mean over
     frames. A group with no valid pixel in a frame is NaN (the reference), unless
     ``skip_empty=True`` leaves such frames out of that group.
+
+    ``constant_baseline`` (normalised log depth, e.g. a training set's mean) also scores that
+    constant at every pixel on the same frames: the result then has a ``baseline`` entry with
+    ``constant_normalized``, ``constant_m`` and its own ``metrics`` dictionary.
     """
     p = _maps(pred, "pred")
     t = _maps(target, "target")
@@ -55,6 +60,12 @@ def evaluate(
         units=units,
         crop_ymax=crop_ymax,
         skip_empty=skip_empty,
+        constant_baseline=constant_baseline,
     )
     raw = json.loads(text)
-    return {k: (math.nan if v is None else v) for k, v in raw.items()}
+    out: Dict[str, Any] = {k: (math.nan if v is None else v) for k, v in raw.items() if k != "baseline"}
+    if "baseline" in raw:
+        baseline = raw["baseline"]
+        baseline["metrics"] = {k: (math.nan if v is None else v) for k, v in baseline["metrics"].items()}
+        out["baseline"] = baseline
+    return out
