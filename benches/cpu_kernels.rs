@@ -28,11 +28,10 @@ fn gemms(c: &mut Criterion) {
     ] {
         let (a, b) = (data(m * k), data(k * n));
         let mut out = vec![0.0; m * n];
-        if let Some(pb) = PackedB::new(&b, k, n) {
-            group.bench_function(format!("packed_{m}x{k}x{n}"), |bench| {
-                bench.iter(|| packed_gemm(&a, k, m, &pb, &mut out, n, false))
-            });
-        }
+        let pb = PackedB::new(&b, k, n);
+        group.bench_function(format!("packed_{m}x{k}x{n}"), |bench| {
+            bench.iter(|| packed_gemm(&a, k, m, &pb, &mut out, n, false))
+        });
         for (name, backend) in [
             ("matrixmultiply_rayon", GemmBackend::MatrixMultiply),
             (

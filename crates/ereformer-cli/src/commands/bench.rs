@@ -7,7 +7,9 @@ use anyhow::Context;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use ereformer_core::engine::{BackendPath, Engine, EngineConfig, LoadOptions};
-use ereformer_core::model::cpu::gemm::{gemm as native_gemm, set_gemm_backend, GemmBackend, Mat};
+use ereformer_core::model::cpu::gemm::{
+    gemm as native_gemm, packed_gemm, set_gemm_backend, GemmBackend, Mat, PackedB,
+};
 use ereformer_core::model::flops::{count, GrvitForm};
 use ereformer_core::model::{Ereformer, Preset, Stage, Trace};
 use serde::Serialize;
@@ -46,7 +48,8 @@ pub struct BenchArgs {
     /// Which implementation runs the steps (auto: native kernels on the CPU device).
     #[arg(long, value_enum, default_value_t = PathArg::Auto)]
     pub path: PathArg,
-    /// GEMM library of the native path.
+    /// GEMM library of the native path's products other than linear layers (the linear
+    /// layers always run the pre-packed kernel).
     #[arg(long, value_enum, default_value_t = GemmArg::Matrixmultiply)]
     pub gemm: GemmArg,
 }
@@ -73,7 +76,8 @@ pub struct BenchReport {
     pub device: String,
     /// `burn` or `native`.
     pub path: String,
-    /// GEMM library of the native path.
+    /// GEMM library of the native path's products other than linear layers (the linear
+    /// layers always run the pre-packed kernel).
     pub gemm: String,
     pub steps: usize,
     pub median_ms: f64,
@@ -85,6 +89,10 @@ pub struct BenchReport {
     /// A 2048³ f32 matmul through the engine's own backend (burn's, or the native path's GEMM),
     /// in the same run.
     pub sgemm_gflops: Option<f64>,
+    /// Native path: the pre-packed kernel's and the library's 2048³ figures (the larger is
+    /// `sgemm_gflops`).
+    pub sgemm_packed_gflops: Option<f64>,
+    pub sgemm_library_gflops: Option<f64>,
     /// `gflops / sgemm_gflops`.
     pub sgemm_ratio: Option<f64>,
     pub peak_rss_mb: Option<f64>,
@@ -122,8 +130,9 @@ pub fn sgemm_gflops(device: &Device, n: usize) -> f64 {
     2.0 * (n as f64).powi(3) / best / 1e9
 }
 
-/// GFLOP/s of a 2048³-style f32 matmul through the native path's GEMM (best of four).
-pub fn native_sgemm_gflops(n: usize) -> f64 {
+/// GFLOP/s of an `n`³ f32 matmul through the native path's two GEMMs (best of four each): its
+/// pre-packed kernel (the linear layers') and the selected library (everything else).
+pub fn native_sgemm_gflops(n: usize) -> (f64, f64) {
     let a: Vec<f32> = (0..n * n)
         .map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5)
         .collect();
@@ -131,13 +140,20 @@ pub fn native_sgemm_gflops(n: usize) -> f64 {
         .map(|i| ((i * 104729) % 1000) as f32 * 1e-3 - 0.5)
         .collect();
     let mut c = vec![0.0f32; n * n];
-    let mut best = f64::INFINITY;
-    for _ in 0..4 {
-        let start = Instant::now();
-        native_gemm(Mat::rm(&a, n, n, n), Mat::rm(&b, n, n, n), &mut c, n, false);
-        best = best.min(start.elapsed().as_secs_f64());
-    }
-    2.0 * (n as f64).powi(3) / best / 1e9
+    let packed_b = PackedB::new(&b, n, n);
+    let best = |f: &mut dyn FnMut()| {
+        let mut best = f64::INFINITY;
+        for _ in 0..4 {
+            let start = Instant::now();
+            f();
+            best = best.min(start.elapsed().as_secs_f64());
+        }
+        2.0 * (n as f64).powi(3) / best / 1e9
+    };
+    let packed = best(&mut || packed_gemm(&a, n, n, &packed_b, &mut c, n, false));
+    let library =
+        best(&mut || native_gemm(Mat::rm(&a, n, n, n), Mat::rm(&b, n, n, n), &mut c, n, false));
+    (packed, library)
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
@@ -198,13 +214,15 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let flop =
         count(&config, args.height, args.width, GrvitForm::Associative).total() * args.batch as f64;
     let gflops = flop / 1e9 / (median_ms / 1e3);
-    let sgemm = (!args.no_sgemm).then(|| {
-        if native {
-            native_sgemm_gflops(2048)
-        } else {
-            sgemm_gflops(&device, 2048)
-        }
-    });
+    // On the native path the reference figure is the faster of its two GEMMs.
+    let (sgemm, sgemm_parts) = if args.no_sgemm {
+        (None, None)
+    } else if native {
+        let (packed, library) = native_sgemm_gflops(2048);
+        (Some(packed.max(library)), Some((packed, library)))
+    } else {
+        (Some(sgemm_gflops(&device, 2048)), None)
+    };
     let report = BenchReport {
         preset: label,
         height: args.height,
@@ -221,6 +239,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         gflop_per_step: flop / 1e9,
         gflops,
         sgemm_gflops: sgemm,
+        sgemm_packed_gflops: sgemm_parts.map(|p| p.0),
+        sgemm_library_gflops: sgemm_parts.map(|p| p.1),
         sgemm_ratio: sgemm.map(|s| gflops / s),
         peak_rss_mb: peak_rss_mb(),
         weights_mb,
@@ -255,6 +275,12 @@ fn print_table(r: &BenchReport) {
             "  sgemm 2048³    {:.1} GFLOP/s on the same backend  → {:.0}% of it",
             s,
             ratio * 100.0
+        );
+    }
+    if let (Some(p), Some(l)) = (r.sgemm_packed_gflops, r.sgemm_library_gflops) {
+        println!(
+            "                 (pre-packed kernel {p:.1}, {} {l:.1})",
+            r.gemm
         );
     }
     if let Some(m) = r.peak_rss_mb {

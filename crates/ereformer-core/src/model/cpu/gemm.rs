@@ -235,125 +235,340 @@ pub fn gemm_with(
     }
 }
 
-/// A right-hand operand `[k, n]` pre-packed at load time into column panels `[n/NB][k][NB]`
-/// (NB = 64 or 32), for [`packed_gemm`]: the activations are then read in place (broadcast
-/// from their rows) and nothing is packed per call.
+/// Width of a column panel of [`PackedB`]: two AVX2 registers.
+const NB: usize = 16;
+/// Rows of one micro-tile: 6 × 16 accumulators are 12 of AVX2's 16 registers.
+const MR: usize = 6;
+/// Rows of A one task multiplies with every panel it owns (kept in L1/L2 across panels).
+const MC: usize = 48;
+
+/// A right-hand operand `[k, n]` packed once, at load time, into column panels of 16
+/// (`[n/16][k][16]`, the last panel zero-padded), for [`packed_gemm`]: the micro-kernel then
+/// reads B contiguously and the activations in place (broadcast from their rows), so a product
+/// packs nothing per call (matrixmultiply packs A and B on every call, which on the network's
+/// short inner dimensions cost about a third of its kernel time).
 #[derive(Debug, Clone)]
 pub struct PackedB {
     panels: Vec<f32>,
     k: usize,
     n: usize,
-    nb: usize,
 }
 
 impl PackedB {
-    /// `None` when `n` is not a multiple of 32 (the tiny test model's widths).
-    pub fn new(w: &[f32], k: usize, n: usize) -> Option<Self> {
-        let nb = if n % 64 == 0 {
-            64
-        } else if n % 32 == 0 {
-            32
-        } else {
-            return None;
-        };
-        let mut panels = Vec::with_capacity(k * n);
-        for p in 0..n / nb {
+    /// Packs a row-major `[k, n]` matrix.
+    pub fn new(w: &[f32], k: usize, n: usize) -> Self {
+        assert!(
+            w.len() >= k * n,
+            "weight has {} values, not {k}×{n}",
+            w.len()
+        );
+        let count = n.div_ceil(NB);
+        let mut panels = vec![0.0; count * k * NB];
+        for p in 0..count {
+            let cols = NB.min(n - p * NB);
             for kk in 0..k {
-                panels.extend_from_slice(&w[kk * n + p * nb..kk * n + (p + 1) * nb]);
+                let dst = (p * k + kk) * NB;
+                panels[dst..dst + cols]
+                    .copy_from_slice(&w[kk * n + p * NB..kk * n + p * NB + cols]);
             }
         }
-        Some(Self { panels, k, n, nb })
+        Self { panels, k, n }
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// The values of the original `[k, n]` matrix (for export and tests).
+    pub fn unpack(&self) -> Vec<f32> {
+        let mut w = vec![0.0; self.k * self.n];
+        for p in 0..self.n.div_ceil(NB) {
+            let cols = NB.min(self.n - p * NB);
+            for kk in 0..self.k {
+                let src = (p * self.k + kk) * NB;
+                w[kk * self.n + p * NB..kk * self.n + p * NB + cols]
+                    .copy_from_slice(&self.panels[src..src + cols]);
+            }
+        }
+        w
     }
 }
 
+/// One `R × 16` tile of `C (+)= A·B` over `k` (portable: plain multiply-adds, which compilers
+/// vectorise; no `mul_add`, which without FMA hardware is a slow library call).
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn micro<const NB: usize, const R: usize>(
+fn micro_portable<const R: usize>(
     a: &[f32],
     lda: usize,
     bp: &[f32],
     k: usize,
     c: &mut [f32],
     ldc: usize,
+    cols: usize,
     accumulate: bool,
 ) {
     let mut acc = [[0.0f32; NB]; R];
-    let rows: [&[f32]; R] = std::array::from_fn(|r| &a[r * lda..r * lda + k]);
     for (kk, b) in bp.chunks_exact(NB).take(k).enumerate() {
-        let b: &[f32; NB] = b.try_into().expect("panel row");
         for r in 0..R {
-            let av = rows[r][kk];
+            let av = a[r * lda + kk];
             for j in 0..NB {
                 acc[r][j] += av * b[j];
             }
         }
     }
     for (r, a) in acc.iter().enumerate() {
-        let row = &mut c[r * ldc..r * ldc + NB];
+        let row = &mut c[r * ldc..r * ldc + cols];
         if accumulate {
-            for j in 0..NB {
-                row[j] += a[j];
+            for (y, v) in row.iter_mut().zip(a) {
+                *y += v;
             }
         } else {
-            row.copy_from_slice(a);
+            row.copy_from_slice(&a[..cols]);
         }
     }
 }
 
-#[inline(always)]
+/// [`micro_portable`] with AVX2 + FMA on a full 6-row tile: 12 accumulators held in named
+/// registers (an array of them is kept on the stack by the compiler, which made the kernel
+/// three times slower). A tile of fewer rows repeats its first row and stores only `rows`.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `a` must hold `rows` rows of `k` values at stride `lda`,
+/// `bp` `k` panel rows, and `c` `rows` rows of `cols` values at stride `ldc`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-fn packed_block<const NB: usize, const R: usize>(
+unsafe fn micro_avx2(
+    rows: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    k: usize,
+    c: *mut f32,
+    ldc: usize,
+    cols: usize,
+    accumulate: bool,
+) {
+    use std::arch::x86_64::*;
+    let row = |r: usize| if r < rows { a.add(r * lda) } else { a };
+    let (a0, a1, a2, a3, a4, a5) = (row(0), row(1), row(2), row(3), row(4), row(5));
+    let z = _mm256_setzero_ps();
+    let (mut c00, mut c01, mut c10, mut c11, mut c20, mut c21) = (z, z, z, z, z, z);
+    let (mut c30, mut c31, mut c40, mut c41, mut c50, mut c51) = (z, z, z, z, z, z);
+    for kk in 0..k {
+        let b0 = _mm256_loadu_ps(bp.add(kk * NB));
+        let b1 = _mm256_loadu_ps(bp.add(kk * NB + 8));
+        let v = _mm256_broadcast_ss(&*a0.add(kk));
+        c00 = _mm256_fmadd_ps(v, b0, c00);
+        c01 = _mm256_fmadd_ps(v, b1, c01);
+        let v = _mm256_broadcast_ss(&*a1.add(kk));
+        c10 = _mm256_fmadd_ps(v, b0, c10);
+        c11 = _mm256_fmadd_ps(v, b1, c11);
+        let v = _mm256_broadcast_ss(&*a2.add(kk));
+        c20 = _mm256_fmadd_ps(v, b0, c20);
+        c21 = _mm256_fmadd_ps(v, b1, c21);
+        let v = _mm256_broadcast_ss(&*a3.add(kk));
+        c30 = _mm256_fmadd_ps(v, b0, c30);
+        c31 = _mm256_fmadd_ps(v, b1, c31);
+        let v = _mm256_broadcast_ss(&*a4.add(kk));
+        c40 = _mm256_fmadd_ps(v, b0, c40);
+        c41 = _mm256_fmadd_ps(v, b1, c41);
+        let v = _mm256_broadcast_ss(&*a5.add(kk));
+        c50 = _mm256_fmadd_ps(v, b0, c50);
+        c51 = _mm256_fmadd_ps(v, b1, c51);
+    }
+    let acc = [
+        (c00, c01),
+        (c10, c11),
+        (c20, c21),
+        (c30, c31),
+        (c40, c41),
+        (c50, c51),
+    ];
+    for (r, &(lo, hi)) in acc.iter().enumerate().take(rows) {
+        let out = c.add(r * ldc);
+        if cols == NB {
+            let (mut lo, mut hi) = (lo, hi);
+            if accumulate {
+                lo = _mm256_add_ps(lo, _mm256_loadu_ps(out));
+                hi = _mm256_add_ps(hi, _mm256_loadu_ps(out.add(8)));
+            }
+            _mm256_storeu_ps(out, lo);
+            _mm256_storeu_ps(out.add(8), hi);
+        } else {
+            let mut tmp = [0.0f32; NB];
+            _mm256_storeu_ps(tmp.as_mut_ptr(), lo);
+            _mm256_storeu_ps(tmp.as_mut_ptr().add(8), hi);
+            for (j, v) in tmp.iter().enumerate().take(cols) {
+                if accumulate {
+                    *out.add(j) += v;
+                } else {
+                    *out.add(j) = *v;
+                }
+            }
+        }
+    }
+}
+
+/// Whether the AVX2 + FMA micro-kernel can run here (detected once).
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::sync::OnceLock;
+        static HAS: OnceLock<bool> = OnceLock::new();
+        *HAS.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// One tile of `rows ≤ MR` rows: dispatches on the row count and the CPU.
+#[allow(clippy::too_many_arguments)]
+fn tile(
+    avx2: bool,
+    rows: usize,
     a: &[f32],
     lda: usize,
-    rows: usize,
+    bp: &[f32],
+    k: usize,
+    c: &mut [f32],
+    ldc: usize,
+    cols: usize,
+    accumulate: bool,
+) {
+    debug_assert!(rows >= 1 && rows <= MR);
+    debug_assert!(a.len() > (rows - 1) * lda + k - 1 && bp.len() >= k * NB);
+    debug_assert!(c.len() >= (rows - 1) * ldc + cols);
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: AVX2/FMA were detected; the slices hold the rows and panel rows the kernel
+        // reads and the tile it writes (checked by the callers' bounds).
+        unsafe {
+            micro_avx2(
+                rows,
+                a.as_ptr(),
+                lda,
+                bp.as_ptr(),
+                k,
+                c.as_mut_ptr(),
+                ldc,
+                cols,
+                accumulate,
+            )
+        };
+        return;
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx2;
+    macro_rules! go {
+        ($r:literal) => {
+            micro_portable::<$r>(a, lda, bp, k, c, ldc, cols, accumulate)
+        };
+    }
+    match rows {
+        6 => go!(6),
+        5 => go!(5),
+        4 => go!(4),
+        3 => go!(3),
+        2 => go!(2),
+        _ => go!(1),
+    }
+}
+
+/// `C[m, n] (+)= A[m, from..from+len] · B[from..from+len, :]` for row-major A (row stride
+/// `lda`, `a` starting at column `from`) and C (row stride `ldc`), B pre-packed; `len` rows of
+/// B starting at row `from` (a product with one part of a concatenated input). Parallel over
+/// tiles of 48 rows × a group of panels, as many tasks as keep both cores busy.
+#[allow(clippy::too_many_arguments)]
+pub fn packed_gemm_rows(
+    a: &[f32],
+    lda: usize,
+    m: usize,
     pb: &PackedB,
+    from: usize,
+    len: usize,
     c: &mut [f32],
     ldc: usize,
     accumulate: bool,
+    threads: bool,
 ) {
-    let k = pb.k;
-    for p in 0..pb.n / NB {
-        let bp = &pb.panels[p * k * NB..(p + 1) * k * NB];
-        let mut r0 = 0;
-        while r0 + R <= rows {
-            micro::<NB, R>(
-                &a[r0 * lda..],
-                lda,
-                bp,
-                k,
-                &mut c[r0 * ldc + p * NB..],
-                ldc,
-                accumulate,
-            );
-            r0 += R;
+    let (k, n) = (len, pb.n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        from + len <= pb.k,
+        "rows {from}..{} of a {}-row weight",
+        from + len,
+        pb.k
+    );
+    assert!(
+        k == 0 || (m - 1) * lda + k <= a.len(),
+        "A view out of bounds"
+    );
+    assert!((m - 1) * ldc + n <= c.len(), "C view out of bounds");
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                c[r * ldc..r * ldc + n].fill(0.0);
+            }
         }
-        while r0 < rows {
-            micro::<NB, 1>(
-                &a[r0 * lda..],
-                lda,
-                bp,
-                k,
-                &mut c[r0 * ldc + p * NB..],
-                ldc,
-                accumulate,
-            );
-            r0 += 1;
+        return;
+    }
+    let avx2 = has_avx2_fma();
+    let panels = n.div_ceil(NB);
+    let row_blocks = m.div_ceil(MC);
+    let workers = if threads && 2 * m * n * k >= 1 << 21 {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    // Enough tasks for the workers, splitting the panels only when the rows are too few.
+    let panel_groups = (2 * workers).div_ceil(row_blocks).clamp(1, panels);
+    let per_group = panels.div_ceil(panel_groups);
+    let panel_groups = panels.div_ceil(per_group);
+    let cptr = SendPtr(c.as_mut_ptr());
+    let c_len = c.len();
+    let run = |task: usize| {
+        let (rb, g) = (task / panel_groups, task % panel_groups);
+        let r0 = rb * MC;
+        let rows = MC.min(m - r0);
+        for p in g * per_group..((g + 1) * per_group).min(panels) {
+            let cols = NB.min(n - p * NB);
+            let bp = &pb.panels[(p * pb.k + from) * NB..(p * pb.k + from + k) * NB];
+            let mut r = 0;
+            while r < rows {
+                let tr = MR.min(rows - r);
+                let at = (r0 + r) * lda;
+                let ct = (r0 + r) * ldc + p * NB;
+                // SAFETY: tasks write disjoint tiles (distinct row blocks or panels) of C, all
+                // inside `c` (bounds checked above); C is not read by anyone else meanwhile.
+                let cs = unsafe { std::slice::from_raw_parts_mut(cptr.get().add(ct), c_len - ct) };
+                tile(avx2, tr, &a[at..], lda, bp, k, cs, ldc, cols, accumulate);
+                r += tr;
+            }
         }
+    };
+    let tasks = row_blocks * panel_groups;
+    if workers > 1 && tasks > 1 {
+        use rayon::prelude::*;
+        (0..tasks).into_par_iter().for_each(run);
+    } else {
+        (0..tasks).for_each(run);
     }
 }
 
-super::kernels::dispatch! {
-    /// `C[rows, n] (+)= A[rows, k] · B` for row-major A (row stride `lda`) and packed B.
-    fn packed_rows(a: &[f32], lda: usize, rows: usize, pb: &PackedB, c: &mut [f32], ldc: usize, accumulate: bool) {
-        if pb.nb == 64 {
-            packed_block::<64, 6>(a, lda, rows, pb, c, ldc, accumulate)
-        } else {
-            packed_block::<32, 12>(a, lda, rows, pb, c, ldc, accumulate)
-        }
-    }
-}
-
-/// `C (+)= A·B` with pre-packed B, parallel over row blocks.
+/// `C (+)= A·B` with pre-packed B (all of its rows), parallel.
 pub fn packed_gemm(
     a: &[f32],
     lda: usize,
@@ -363,40 +578,24 @@ pub fn packed_gemm(
     ldc: usize,
     accumulate: bool,
 ) {
-    if m == 0 {
-        return;
-    }
-    assert!((m - 1) * lda + pb.k <= a.len(), "A view out of bounds");
-    assert!((m - 1) * ldc + pb.n <= c.len(), "C view out of bounds");
-    use rayon::prelude::*;
-    const ROWS: usize = 96;
-    let limit = (m - 1) * ldc + pb.n;
-    c[..limit]
-        .par_chunks_mut(ROWS * ldc)
-        .enumerate()
-        .for_each(|(i, cc)| {
-            let r0 = i * ROWS;
-            let rows = ROWS.min(m - r0);
-            packed_rows(&a[r0 * lda..], lda, rows, pb, cc, ldc, accumulate);
-        });
+    packed_gemm_rows(a, lda, m, pb, 0, pb.k, c, ldc, accumulate, true)
 }
 
-/// A linear layer `y = x·Wᵀ + b`, the weight kept as burn stores it: `[in, out]` row-major,
-/// which is exactly the right-hand operand. (No pre-packed copy: [`packed_gemm`]'s portable
-/// micro-kernel measured 2.5× slower than matrixmultiply on the network's shapes, and a second
-/// copy of every weight would cost as much memory as the weights themselves.)
+/// A linear layer `y = x·Wᵀ + b`, the weight held only pre-packed ([`PackedB`] of burn's
+/// `[in, out]` layout, which is the right-hand operand), so the native path keeps one copy.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    pub weight: Vec<f32>,
+    pub weight: PackedB,
     pub bias: Option<Vec<f32>>,
     pub d_in: usize,
     pub d_out: usize,
 }
 
 impl Linear {
+    /// `weight`: row-major `[d_in, d_out]`.
     pub fn new(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Self {
         Self {
-            weight,
+            weight: PackedB::new(&weight, d_in, d_out),
             bias,
             d_in,
             d_out,
@@ -435,14 +634,18 @@ impl Linear {
         from: usize,
         len: usize,
     ) {
-        let a = Mat::rm(x, rows, len, rsx);
-        let b = Mat::rm(
-            &self.weight[from * self.d_out..],
+        packed_gemm_rows(
+            x,
+            rsx,
+            rows,
+            &self.weight,
+            from,
             len,
-            self.d_out,
-            self.d_out,
+            y,
+            rsy,
+            accumulate,
+            true,
         );
-        gemm(a, b, y, rsy, accumulate);
     }
 
     /// Adds the bias to every row of `y` (row stride `rsy`).
@@ -472,32 +675,101 @@ mod tests {
 
     #[test]
     fn packed_product_matches_matrixmultiply() {
-        for (m, k, n) in [(100, 96, 288), (13, 40, 96), (7, 384, 64), (1, 5, 32)] {
+        // Edges: rows not a multiple of 6 or 48, columns not of 16, one row, long k, few rows
+        // and many columns (the panel split), a row sub-range of B.
+        for (m, k, n) in [
+            (100, 96, 288),
+            (13, 40, 96),
+            (7, 384, 64),
+            (1, 5, 32),
+            (53, 7, 21),
+            (5, 3072, 40),
+            (84, 96, 3072),
+            (2, 1, 1),
+        ] {
             let a: Vec<f32> = (0..m * k)
                 .map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8)
                 .collect();
             let b: Vec<f32> = (0..k * n)
                 .map(|i| ((i * 7) % 23) as f32 * 0.05 - 0.5)
                 .collect();
-            let mut want = vec![1.0; m * n];
-            gemm_with(
-                GemmBackend::MatrixMultiplyThreaded,
-                Mat::rm(&a, m, k, k),
-                Mat::rm(&b, k, n, n),
-                &mut want,
-                n,
-                true,
-                false,
-            );
-            let pb = PackedB::new(&b, k, n).expect("packable");
-            let mut got = vec![1.0; m * n];
-            packed_gemm(&a, k, m, &pb, &mut got, n, true);
-            let diff = want
-                .iter()
-                .zip(&got)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0, f32::max);
-            assert!(diff < 1e-3, "{m}x{k}x{n}: {diff}");
+            let pb = PackedB::new(&b, k, n);
+            assert_eq!(pb.unpack(), b);
+            for accumulate in [false, true] {
+                let mut want = vec![1.0; m * n];
+                gemm_with(
+                    GemmBackend::MatrixMultiply,
+                    Mat::rm(&a, m, k, k),
+                    Mat::rm(&b, k, n, n),
+                    &mut want,
+                    n,
+                    accumulate,
+                    false,
+                );
+                let mut got = vec![1.0; m * n];
+                packed_gemm(&a, k, m, &pb, &mut got, n, accumulate);
+                let diff = want
+                    .iter()
+                    .zip(&got)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max);
+                assert!(diff < 1e-3, "{m}x{k}x{n} accumulate {accumulate}: {diff}");
+            }
+            // Rows from..from+len of B against the columns from..from+len of A.
+            if k >= 4 {
+                let (from, len) = (1, k / 2);
+                let mut want = vec![0.0; m * n];
+                gemm_with(
+                    GemmBackend::MatrixMultiply,
+                    Mat::rm(&a[from..], m, len, k),
+                    Mat::rm(&b[from * n..], len, n, n),
+                    &mut want,
+                    n,
+                    false,
+                    false,
+                );
+                let mut got = vec![0.0; m * n];
+                packed_gemm_rows(&a[from..], k, m, &pb, from, len, &mut got, n, false, true);
+                let diff = want
+                    .iter()
+                    .zip(&got)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max);
+                assert!(diff < 1e-3, "{m}x{k}x{n} rows {from}+{len}: {diff}");
+            }
+        }
+    }
+
+    #[test]
+    fn portable_tile_matches_the_avx2_tile() {
+        let (k, n) = (37, 16);
+        let a: Vec<f32> = (0..MR * k).map(|i| (i % 11) as f32 * 0.3 - 1.0).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect();
+        let pb = PackedB::new(&b, k, n);
+        for rows in 1..=MR {
+            for cols in [16, 9] {
+                let mut x = vec![0.5; rows * n];
+                let mut y = vec![0.5; rows * n];
+                tile(false, rows, &a, k, &pb.panels, k, &mut x, n, cols, true);
+                tile(
+                    has_avx2_fma(),
+                    rows,
+                    &a,
+                    k,
+                    &pb.panels,
+                    k,
+                    &mut y,
+                    n,
+                    cols,
+                    true,
+                );
+                let diff = x
+                    .iter()
+                    .zip(&y)
+                    .map(|(p, q)| (p - q).abs())
+                    .fold(0.0, f32::max);
+                assert!(diff < 1e-4, "rows {rows} cols {cols}: {diff}");
+            }
         }
     }
 }
