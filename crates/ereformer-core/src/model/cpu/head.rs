@@ -9,7 +9,7 @@
 
 use rayon::prelude::*;
 
-use super::gemm::{gemm_serial, Mat};
+use super::gemm::packed_gemm_rows;
 use super::kernels::dispatch;
 use super::params::ConvTaps;
 use crate::model::interpolate::bicubic_matrix;
@@ -152,12 +152,17 @@ pub fn conv3x3_tiled(
             for t in 0..9 {
                 let (ky, kx) = (t / 3, t % 3);
                 let off = (j0 + ky * wp + kx) * cin;
-                gemm_serial(
-                    Mat::rm(&inp[off..], rows, cin, cin),
-                    Mat::rm(&conv.taps[t * cin * cout..], cin, cout, cout),
+                packed_gemm_rows(
+                    &inp[off..],
+                    cin,
+                    rows,
+                    &conv.packed,
+                    t * cin,
+                    cin,
                     tile,
                     cout,
                     t > 0,
+                    false,
                 );
             }
             epilogue(tile);

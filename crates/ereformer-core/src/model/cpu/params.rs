@@ -8,7 +8,7 @@ use burn::nn::{LayerNorm, Linear as BurnLinear};
 use burn::tensor::Tensor;
 
 use super::attention::{expand_bias, LnParams};
-use super::gemm::Linear;
+use super::gemm::{Linear, PackedB};
 use crate::model::attention::RelativePositionBias;
 use crate::model::ereformer::Ereformer;
 use crate::model::ffn::FeedForward;
@@ -42,7 +42,11 @@ pub fn linear(l: &BurnLinear) -> Linear {
 /// A 3×3 (or k×k) convolution as one `[cin, cout]` matrix per tap, taps row-major.
 #[derive(Debug, Clone)]
 pub struct ConvTaps {
+    /// `[k·k, cin, cout]`: tap `t` is a `[cin, cout]` right-hand operand.
     pub taps: Vec<f32>,
+    /// The same taps stacked as one pre-packed `[k·k·cin, cout]` operand (the head's
+    /// convolutions are small: the second copy costs a few hundred kB).
+    pub packed: PackedB,
     pub bias: Vec<f32>,
     pub cin: usize,
     pub cout: usize,
@@ -67,6 +71,7 @@ pub fn conv_taps(conv: &Conv2d) -> ConvTaps {
         .map(param)
         .unwrap_or_else(|| vec![0.0; cout]);
     ConvTaps {
+        packed: PackedB::new(&taps, kh * kw * cin, cout),
         taps,
         bias,
         cin,
