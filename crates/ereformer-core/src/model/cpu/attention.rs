@@ -267,9 +267,155 @@ fn softmax_inline(x: &mut [f32]) {
 
 super::kernels::dispatch! {
     #[allow(clippy::too_many_arguments)]
-    fn window_heads_d32(base: &[f32], o: &mut [f32], m: usize, c: usize, heads: usize, scale: f32, bias: &[f32], mask: Option<&[f32]>) {
+    fn window_heads_d32_portable(base: &[f32], o: &mut [f32], m: usize, c: usize, heads: usize, scale: f32, bias: &[f32], mask: Option<&[f32]>) {
         window_heads::<32>(base, o, m, c, heads, scale, bias, mask)
     }
+}
+
+/// [`window_heads`] for `D = 32` with AVX2 + FMA: 2 query rows × 32 keys (logits) and 2 rows ×
+/// 32 channels (P·V) per register tile, eight accumulators each, fused multiply-adds. The
+/// portable version's 4 × 64 and 8 × 32 tiles do not fit AVX2's 16 registers and spill.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; the slices as for [`window_heads`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn window_heads_d32_avx2(
+    base: &[f32],
+    o: &mut [f32],
+    m: usize,
+    c: usize,
+    heads: usize,
+    scale: f32,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+) {
+    use std::arch::x86_64::*;
+    const D: usize = 32;
+    let rs = 3 * c;
+    assert!(m <= MP && base.len() >= (m - 1) * rs + 3 * c && o.len() >= (m - 1) * c + c);
+    assert!(bias.len() >= heads * m * m && mask.is_none_or(|mk| mk.len() >= m * m));
+    // Kᵀ, zero beyond m so that the padded key columns are finite (and unused).
+    let mut kt = [[0.0f32; MP]; D];
+    let mut s = [[0.0f32; MP]; MP];
+    let b = base.as_ptr();
+    for h in 0..heads {
+        let (q0, k0, v0) = (h * D, c + h * D, 2 * c + h * D);
+        for j in 0..m {
+            for dd in 0..D {
+                kt[dd][j] = base[j * rs + k0 + dd];
+            }
+        }
+        let bh = &bias[h * m * m..(h + 1) * m * m];
+        let key_blocks = m.div_ceil(D);
+        let mut i = 0;
+        while i < m {
+            let i1 = (i + 1).min(m - 1);
+            let (qa, qb) = (b.add(i * rs + q0), b.add(i1 * rs + q0));
+            for jb in 0..key_blocks {
+                let j0 = jb * D;
+                let z = _mm256_setzero_ps();
+                let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+                let (mut b0, mut b1, mut b2, mut b3) = (z, z, z, z);
+                for (dd, krow) in kt.iter().enumerate() {
+                    let kp = krow.as_ptr().add(j0);
+                    let (k_0, k_1) = (_mm256_loadu_ps(kp), _mm256_loadu_ps(kp.add(8)));
+                    let (k_2, k_3) = (_mm256_loadu_ps(kp.add(16)), _mm256_loadu_ps(kp.add(24)));
+                    let x = _mm256_set1_ps(*qa.add(dd));
+                    a0 = _mm256_fmadd_ps(x, k_0, a0);
+                    a1 = _mm256_fmadd_ps(x, k_1, a1);
+                    a2 = _mm256_fmadd_ps(x, k_2, a2);
+                    a3 = _mm256_fmadd_ps(x, k_3, a3);
+                    let y = _mm256_set1_ps(*qb.add(dd));
+                    b0 = _mm256_fmadd_ps(y, k_0, b0);
+                    b1 = _mm256_fmadd_ps(y, k_1, b1);
+                    b2 = _mm256_fmadd_ps(y, k_2, b2);
+                    b3 = _mm256_fmadd_ps(y, k_3, b3);
+                }
+                for (row, acc) in [(i, [a0, a1, a2, a3]), (i1, [b0, b1, b2, b3])] {
+                    let sp = s[row].as_mut_ptr().add(j0);
+                    for (q, v) in acc.iter().enumerate() {
+                        _mm256_storeu_ps(sp.add(8 * q), *v);
+                    }
+                }
+            }
+            for row in [i, i1].into_iter().take(if i1 > i { 2 } else { 1 }) {
+                let srow = &mut s[row][..m];
+                let brow = &bh[row * m..(row + 1) * m];
+                match mask {
+                    Some(mk) => {
+                        let mrow = &mk[row * m..(row + 1) * m];
+                        for j in 0..m {
+                            srow[j] = srow[j] * scale + brow[j] + mrow[j];
+                        }
+                    }
+                    None => {
+                        for j in 0..m {
+                            srow[j] = srow[j] * scale + brow[j];
+                        }
+                    }
+                }
+                softmax_inline(srow);
+            }
+            i += 2;
+        }
+        // o = P·V, two rows at a time.
+        let mut i = 0;
+        while i < m {
+            let i1 = (i + 1).min(m - 1);
+            let z = _mm256_setzero_ps();
+            let (mut a0, mut a1, mut a2, mut a3) = (z, z, z, z);
+            let (mut b0, mut b1, mut b2, mut b3) = (z, z, z, z);
+            for j in 0..m {
+                let vp = b.add(j * rs + v0);
+                let (v_0, v_1) = (_mm256_loadu_ps(vp), _mm256_loadu_ps(vp.add(8)));
+                let (v_2, v_3) = (_mm256_loadu_ps(vp.add(16)), _mm256_loadu_ps(vp.add(24)));
+                let x = _mm256_set1_ps(s[i][j]);
+                a0 = _mm256_fmadd_ps(x, v_0, a0);
+                a1 = _mm256_fmadd_ps(x, v_1, a1);
+                a2 = _mm256_fmadd_ps(x, v_2, a2);
+                a3 = _mm256_fmadd_ps(x, v_3, a3);
+                let y = _mm256_set1_ps(s[i1][j]);
+                b0 = _mm256_fmadd_ps(y, v_0, b0);
+                b1 = _mm256_fmadd_ps(y, v_1, b1);
+                b2 = _mm256_fmadd_ps(y, v_2, b2);
+                b3 = _mm256_fmadd_ps(y, v_3, b3);
+            }
+            let rows = if i1 > i { 2 } else { 1 };
+            for (row, acc) in [(i, [a0, a1, a2, a3]), (i1, [b0, b1, b2, b3])]
+                .into_iter()
+                .take(rows)
+            {
+                let op = o.as_mut_ptr().add(row * c + h * D);
+                for (q, v) in acc.iter().enumerate() {
+                    _mm256_storeu_ps(op.add(8 * q), *v);
+                }
+            }
+            i += 2;
+        }
+    }
+}
+
+/// Softmax attention of all heads of one window with `d = 32`: the AVX2 + FMA kernel where the
+/// CPU has it, else the portable one.
+#[allow(clippy::too_many_arguments)]
+fn window_heads_d32(
+    base: &[f32],
+    o: &mut [f32],
+    m: usize,
+    c: usize,
+    heads: usize,
+    scale: f32,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if super::gemm::has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected; the kernel checks its slice bounds.
+        return unsafe { window_heads_d32_avx2(base, o, m, c, heads, scale, bias, mask) };
+    }
+    window_heads_d32_portable(base, o, m, c, heads, scale, bias, mask)
 }
 
 thread_local! {
@@ -369,6 +515,36 @@ fn attention_impl(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn avx2_kernel_matches_the_portable_one() {
+        let (m, c, heads) = (49, 96, 3);
+        let qkv: Vec<f32> = (0..m * 3 * c)
+            .map(|i| (((i * 7919) % 1000) as f32 * 1e-3 - 0.5) * 2.0)
+            .collect();
+        let bias: Vec<f32> = (0..heads * m * m)
+            .map(|i| ((i % 13) as f32 - 6.0) * 0.1)
+            .collect();
+        let mask: Vec<f32> = (0..m * m)
+            .map(|i| if (i / 7) % 5 == 0 { -100.0 } else { 0.0 })
+            .collect();
+        for mk in [None, Some(&mask[..])] {
+            for mm in [49, 16, 1, 33] {
+                let mut a = vec![0.0; m * c];
+                let mut b = vec![0.0; m * c];
+                let bias = &bias[..heads * mm * mm];
+                let mk = mk.map(|k| &k[..mm * mm]);
+                window_heads_d32_portable(&qkv, &mut a, mm, c, heads, 0.17, bias, mk);
+                window_heads_d32(&qkv, &mut b, mm, c, heads, 0.17, bias, mk);
+                let diff = a
+                    .iter()
+                    .zip(&b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max);
+                assert!(diff < 1e-5, "m {mm}: {diff}");
+            }
+        }
+    }
 
     #[test]
     fn specialised_kernel_matches_gemm_path() {

@@ -416,7 +416,7 @@ unsafe fn micro_avx2(
 }
 
 /// Whether the AVX2 + FMA micro-kernel can run here (detected once).
-fn has_avx2_fma() -> bool {
+pub(crate) fn has_avx2_fma() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         use std::sync::OnceLock;
