@@ -753,6 +753,7 @@ fn evaluate(
             EmptyMask::Nan
         },
         constant_baseline,
+        target_crop: None,
     };
     let (pred, target) = (pred.as_array(), target.as_array());
     compute(py, move || {

@@ -40,6 +40,10 @@ pub struct EvalArgs {
     /// Normalisation factor alpha of the log depth.
     #[arg(long, default_value_t = 3.70378)]
     reg_factor: f32,
+    /// Crop each target first, ROW0..ROW1,COL0..COL1 (half-open) or `mvsec`: for predictions
+    /// made with `infer --crop`.
+    #[arg(long, value_parser = super::infer::parse_crop)]
+    target_crop: Option<ereformer_core::tensors::Crop>,
     /// Keep only the first rows of each map (the reference's --crop_ymax).
     #[arg(long)]
     crop_ymax: Option<usize>,
@@ -88,6 +92,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             EmptyMask::Nan
         },
         constant_baseline: None,
+        target_crop: args.target_crop,
     };
     if let Some(c) = args.baseline {
         if !(0.0..=1.0).contains(&c) {

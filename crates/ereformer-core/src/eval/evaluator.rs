@@ -26,6 +26,8 @@ impl Evaluator {
         let baseline = config.constant_baseline.map(|_| {
             Box::new(Evaluator::new(EvalConfig {
                 constant_baseline: None,
+                // The targets it gets are cropped already.
+                target_crop: None,
                 ..config.clone()
             }))
         });
@@ -54,6 +56,22 @@ impl Evaluator {
         pred: ArrayView2<f32>,
         target: ArrayView2<f32>,
     ) -> Result<(), EvalError> {
+        let cropped;
+        let target = match &self.config.target_crop {
+            Some(c) => {
+                let (h, w) = target.dim();
+                if c.row0 + c.height > h || c.col0 + c.width > w {
+                    return Err(EvalError::CropOutside {
+                        frame: self.frames,
+                        crop: (c.row0, c.row0 + c.height, c.col0, c.col0 + c.width),
+                        target: (h, w),
+                    });
+                }
+                cropped = target.slice(s![c.row0..c.row0 + c.height, c.col0..c.col0 + c.width]);
+                cropped
+            }
+            None => target,
+        };
         let groups = self.frame_metrics(pred, target)?;
         if let (Some(baseline), Some(c)) = (&mut self.baseline, self.config.constant_baseline) {
             let value = match self.config.units {
@@ -258,6 +276,50 @@ mod tests {
         let json = serde_json::to_value(&m).unwrap();
         assert_eq!(json["baseline"]["metrics"]["frames"], 2);
         assert!(json["baseline"]["constant_m"].as_f64().is_some());
+    }
+
+    #[test]
+    fn target_crop_scores_the_window() {
+        let norm = DepthNormalization::default();
+        let target = Array2::from_shape_fn((6, 8), |(y, x)| {
+            norm.to_normalized(2.0 + (y * 8 + x) as f32)
+        });
+        let window = target.slice(ndarray::s![1..4, 2..7]).to_owned();
+        let pred = window.mapv(|v| (v * 1.01).min(0.99));
+        let crop = crate::tensors::Crop {
+            row0: 1,
+            col0: 2,
+            height: 3,
+            width: 5,
+        };
+        let mut cropped = Evaluator::new(EvalConfig {
+            target_crop: Some(crop),
+            ..EvalConfig::default()
+        });
+        cropped.add_frame(pred.view(), target.view()).unwrap();
+        let mut by_hand = Evaluator::new(EvalConfig::default());
+        by_hand.add_frame(pred.view(), window.view()).unwrap();
+        // (Debug text, as the empty < 10 m group is NaN in both.)
+        assert_eq!(
+            format!("{:?}", cropped.finish()),
+            format!("{:?}", by_hand.finish())
+        );
+        // A window beyond the target is an error naming both.
+        let far = crate::tensors::Crop {
+            row0: 4,
+            col0: 0,
+            height: 3,
+            width: 5,
+        };
+        let mut ev = Evaluator::new(EvalConfig {
+            target_crop: Some(far),
+            ..EvalConfig::default()
+        });
+        let err = ev
+            .add_frame(pred.view(), target.view())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("rows 4..7") && err.contains("6x8"), "{err}");
     }
 
     #[test]

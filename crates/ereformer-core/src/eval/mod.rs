@@ -70,6 +70,9 @@ pub struct EvalConfig {
     /// same frames and masks: the reference point a trained network has to beat (usually the
     /// training set's mean log depth, [`inputs::mean_normalized_depth`]).
     pub constant_baseline: Option<f32>,
+    /// Crop every target to this window first (a prediction made with `infer --crop` against
+    /// full-size ground truth).
+    pub target_crop: Option<crate::tensors::Crop>,
 }
 
 impl Default for EvalConfig {
@@ -81,6 +84,7 @@ impl Default for EvalConfig {
             crop_ymax: None,
             empty_mask: EmptyMask::Nan,
             constant_baseline: None,
+            target_crop: None,
         }
     }
 }
@@ -99,6 +103,12 @@ impl EvalConfig {
 /// Errors of the evaluation layer.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    #[error("frame {frame}: the target crop rows {}..{}, columns {}..{} does not fit the {}x{} target", crop.0, crop.1, crop.2, crop.3, target.0, target.1)]
+    CropOutside {
+        frame: usize,
+        crop: (usize, usize, usize, usize),
+        target: (usize, usize),
+    },
     #[error("frame {frame}: prediction is {pred:?} but target is {target:?}")]
     ShapeMismatch {
         frame: usize,

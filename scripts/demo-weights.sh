@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Makes the demo weights in weights/ again: simulated training data, a training run, fp16
+# conversion, and the held-out evaluation against the best constant (weights/README.md).
+# Usage: scripts/demo-weights.sh [WORKDIR]   (needs `ereformer` on PATH; ~60-90 min on 2 cores)
+set -euo pipefail
+work="${1:-demo-work}"
+root="$(cd "$(dirname "$0")/.." && pwd)"
+mkdir -p "$work" && cd "$work"
+
+# 8 training sequences (seeds 0-7) and one held-out sequence (seed 1000), 20 s each, 128x96.
+ereformer simulate -o train --sequences 8 --seed 0 --resolution 128x96 --duration 20 -q
+ereformer simulate -o heldout.mcap --seed 1000 --resolution 128x96 --duration 20 -q
+
+# Embed 24, depths 2,2,2,2, heads 1,2,4,8 (4.1 M parameters), from the reference's
+# initialisation; 800 steps of 2 sequences x 8 bins on 64x96 crops, one-cycle to 1e-3.
+ereformer train train/seq_000*.mcap --val heldout.mcap -o run \
+  --preset tiny --embed-dim 24 --num-heads 1,2,4,8 --init-seed 0 \
+  --crop-size 64x96 --sequence-length 8 --batch-size 2 --steps 800 --lr 1e-3 \
+  --val-every 100 --checkpoint-every 100 --seed 0 -q
+
+ereformer convert run/step-000800.safetensors "$root/weights/ereformer-demo-sim.safetensors" --dtype f16 --force
+
+# Held-out evaluation, whole 128x96 frames, state carried through the 20 s.
+ereformer infer heldout.mcap --weights "$root/weights/ereformer-demo-sim.safetensors" -o heldout-depth.mcap --force -q
+ereformer eval --pred heldout-depth.mcap --target heldout.mcap --baseline-from train/seq_000*.mcap
