@@ -11,14 +11,21 @@ mkdir -p "$work" && cd "$work"
 ereformer simulate -o train --sequences 8 --seed 0 --resolution 128x96 --duration 20 -q
 ereformer simulate -o heldout.mcap --seed 1000 --resolution 128x96 --duration 20 -q
 
-# Embed 24, depths 2,2,2,2, heads 1,2,4,8 (4.1 M parameters), from the reference's
+# Stage 1: embed 24, depths 2,2,2,2, heads 1,2,4,8 (4.1 M parameters), from the reference's
 # initialisation; 800 steps of 2 sequences x 8 bins on 64x96 crops, one-cycle to 1e-3.
 ereformer train train/seq_000*.mcap --val heldout.mcap -o run \
   --preset tiny --embed-dim 24 --num-heads 1,2,4,8 --init-seed 0 \
   --crop-size 64x96 --sequence-length 8 --batch-size 2 --steps 800 --lr 1e-3 \
   --val-every 100 --checkpoint-every 100 --seed 0 -q
 
-ereformer convert run/step-000800.safetensors "$root/weights/ereformer-demo-sim.safetensors" --dtype f16 --force
+# Stage 2: the same run continued on whole 96x128 frames (rescaled by 1-1.2 and cropped back),
+# so that the position embeddings are learnt at the size inference uses.
+ereformer train train/seq_000*.mcap --val heldout.mcap -o run-full \
+  --weights run/step-000800.safetensors \
+  --crop-size 96x128 --scales 1,1.1,1.2 --sequence-length 8 --batch-size 2 --steps 250 --lr 3e-4 \
+  --val-every 125 --checkpoint-every 125 --seed 1 -q
+
+ereformer convert run-full/step-000250.safetensors "$root/weights/ereformer-demo-sim.safetensors" --dtype f16 --force
 
 # Held-out evaluation, whole 128x96 frames, state carried through the 20 s.
 ereformer infer heldout.mcap --weights "$root/weights/ereformer-demo-sim.safetensors" -o heldout-depth.mcap --force -q
