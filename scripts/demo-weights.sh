@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Makes the demo weights in weights/ again: simulated training data, a training run, fp16
 # conversion, and the held-out evaluation against the best constant (weights/README.md).
-# Usage: scripts/demo-weights.sh [WORKDIR]   (needs `ereformer` on PATH; ~60-90 min on 2 cores)
+# Usage: scripts/demo-weights.sh [WORKDIR]   (needs `ereformer` on PATH; about 90 min on 2 cores:
+# the trainer keeps one core busy)
 set -euo pipefail
 work="${1:-demo-work}"
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -22,10 +23,16 @@ ereformer train train/seq_000*.mcap --val heldout.mcap -o run \
 # so that the position embeddings are learnt at the size inference uses.
 ereformer train train/seq_000*.mcap --val heldout.mcap -o run-full \
   --weights run/step-000800.safetensors \
-  --crop-size 96x128 --scales 1,1.1,1.2 --sequence-length 8 --batch-size 2 --steps 250 --lr 3e-4 \
-  --val-every 125 --checkpoint-every 125 --seed 1 -q
+  --crop-size 96x128 --scales 1,1.1,1.2 --sequence-length 8 --batch-size 2 --steps 200 --lr 3e-4 \
+  --val-every 100 --checkpoint-every 100 --seed 1 -q
 
-ereformer convert run-full/step-000250.safetensors "$root/weights/ereformer-demo-sim.safetensors" --dtype f16 --force
+# Stage 3: 120 more steps at a third of that learning rate.
+ereformer train train/seq_000*.mcap --val heldout.mcap -o run-full2 \
+  --weights run-full/step-000200.safetensors \
+  --crop-size 96x128 --scales 1,1.1,1.2 --sequence-length 8 --batch-size 2 --steps 120 --lr 1e-4 \
+  --val-every 120 --checkpoint-every 120 --seed 2 -q
+
+ereformer convert run-full2/step-000120.safetensors "$root/weights/ereformer-demo-sim.safetensors" --dtype f16 --force
 
 # Held-out evaluation, whole 128x96 frames, state carried through the 20 s.
 ereformer infer heldout.mcap --weights "$root/weights/ereformer-demo-sim.safetensors" -o heldout-depth.mcap --force -q
