@@ -154,16 +154,12 @@ fn constant_baseline_from_training_recordings() {
     assert!(constant_abs_rel > 0.05, "{constant_abs_rel}");
     assert!(json["abs_rel_diff"].as_f64().unwrap() < 1e-4);
 
-    // The table says how far below the constant the prediction is.
-    let text = ereformer(&[
-        "eval",
-        "--pred",
-        val.to_str().unwrap(),
-        "--target",
-        val.to_str().unwrap(),
-        "--baseline",
-        "0.5",
-    ]);
+    // The table says how far below the constant the prediction is; out of range is refused.
+    let with_baseline = |c: &str| {
+        let (v, b) = (val.to_str().unwrap(), "--baseline");
+        ereformer(&["eval", "--pred", v, "--target", v, b, c])
+    };
+    let text = with_baseline("0.5");
     assert!(text.status.success());
     let text = String::from_utf8_lossy(&text.stdout);
     assert!(text.contains("constant baseline: 0.500000"), "{text}");
@@ -171,15 +167,6 @@ fn constant_baseline_from_training_recordings() {
         text.contains("against the constant: abs_rel_diff"),
         "{text}"
     );
-    // Out of range is refused.
-    let bad = ereformer(&[
-        "eval",
-        "--pred",
-        val.to_str().unwrap(),
-        "--target",
-        val.to_str().unwrap(),
-        "--baseline",
-        "3",
-    ]);
+    let bad = with_baseline("3");
     assert!(!bad.status.success());
 }
