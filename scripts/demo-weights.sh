@@ -12,7 +12,7 @@ mkdir -p "$work" && cd "$work"
 ereformer simulate -o train --sequences 8 --seed 0 --resolution 128x96 --duration 20 -q
 ereformer simulate -o heldout.mcap --seed 1000 --resolution 128x96 --duration 20 -q
 
-# Stage 1: embed 24, depths 2,2,2,2, heads 1,2,4,8 (4.1 M parameters), from the reference's
+# Stage 1: embed 24, depths 2,2,2,2, heads 1,2,4,8 (4.0 M parameters), from the reference's
 # initialisation; 800 steps of 2 sequences x 8 bins on 64x96 crops, one-cycle to 1e-3.
 ereformer train train/seq_000*.mcap --val heldout.mcap -o run \
   --preset tiny --embed-dim 24 --num-heads 1,2,4,8 --init-seed 0 \
