@@ -17,19 +17,38 @@ pub struct Evaluator {
     sums: [GroupMetrics; 4],
     counts: [usize; 4],
     /// Scores the constant of [`EvalConfig::constant_baseline`] on the same frames.
-    baseline: Option<Box<Evaluator>>,
+    baseline: Option<Box<ConstantBaseline>>,
+}
+
+/// The constant prediction scored beside the real one: its value, a map of it (kept while the
+/// frame size stays), and its own accumulator.
+#[derive(Debug, Clone)]
+struct ConstantBaseline {
+    normalized: f32,
+    value: f32,
+    map: Array2<f32>,
+    evaluator: Evaluator,
 }
 
 impl Evaluator {
     pub fn new(config: EvalConfig) -> Self {
         let norm = config.normalization();
-        let baseline = config.constant_baseline.map(|_| {
-            Box::new(Evaluator::new(EvalConfig {
-                constant_baseline: None,
-                // The targets it gets are cropped already.
-                target_crop: None,
-                ..config.clone()
-            }))
+        let baseline = config.constant_baseline.map(|normalized| {
+            Box::new(ConstantBaseline {
+                normalized,
+                // In the units the maps come in.
+                value: match config.units {
+                    Units::Normalized => normalized,
+                    Units::Metres => norm.to_metres(normalized),
+                },
+                map: Array2::zeros((0, 0)),
+                evaluator: Evaluator::new(EvalConfig {
+                    constant_baseline: None,
+                    // The targets it gets are cropped already.
+                    target_crop: None,
+                    ..config.clone()
+                }),
+            })
         });
         Self {
             config,
@@ -73,12 +92,11 @@ impl Evaluator {
             None => target,
         };
         let groups = self.frame_metrics(pred, target)?;
-        if let (Some(baseline), Some(c)) = (&mut self.baseline, self.config.constant_baseline) {
-            let value = match self.config.units {
-                Units::Normalized => c,
-                Units::Metres => self.norm.to_metres(c),
-            };
-            baseline.add_frame(Array2::from_elem(pred.dim(), value).view(), target)?;
+        if let Some(b) = &mut self.baseline {
+            if b.map.dim() != pred.dim() {
+                b.map = Array2::from_elem(pred.dim(), b.value);
+            }
+            b.evaluator.add_frame(b.map.view(), target)?;
         }
         for (k, g) in groups.iter().enumerate() {
             let empty = g.0.iter().all(|v| v.is_nan());
@@ -166,11 +184,9 @@ impl Evaluator {
             cutoff: [avg(1), avg(2), avg(3)],
             baseline: self.baseline.map(|b| {
                 Box::new(Baseline {
-                    normalized: self.config.constant_baseline.unwrap_or(f32::NAN),
-                    metres: self
-                        .norm
-                        .to_metres(self.config.constant_baseline.unwrap_or(f32::NAN)),
-                    metrics: b.finish(),
+                    normalized: b.normalized,
+                    metres: self.norm.to_metres(b.normalized),
+                    metrics: b.evaluator.finish(),
                 })
             }),
         }
