@@ -3,7 +3,9 @@
 
 mod common;
 
-use burn::tensor::Device;
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
 use common::{golden, write_raw_safetensors, TrainingMcap};
 use ereformer_core::model::{Ereformer, Preset};
 use ereformer_core::train::{Budget, DatasetConfig, Recording, TrainConfig, Trainer, TrainingSet};
@@ -71,6 +73,17 @@ fn each_bin_holds_the_events_since_the_previous_depth_stamp() {
 }
 
 fn tiny_trainer(path: &std::path::Path, steps: u64, lr: f64, l: usize) -> Trainer {
+    tiny_trainer_with(path, steps, lr, l, 1, 1)
+}
+
+fn tiny_trainer_with(
+    path: &std::path::Path,
+    steps: u64,
+    lr: f64,
+    l: usize,
+    batch_size: usize,
+    threads: usize,
+) -> Trainer {
     let device = Device::flex().autodiff();
     let config = Preset::Tiny.config();
     let (_, checkpoint) = Ereformer::initialize(&config, 3, &Device::flex()).unwrap();
@@ -78,10 +91,11 @@ fn tiny_trainer(path: &std::path::Path, steps: u64, lr: f64, l: usize) -> Traine
     let data = TrainingSet::load(&[path.to_owned()], &data_config(l)).unwrap();
     let train = TrainConfig {
         data: data_config(l),
-        batch_size: 1,
+        batch_size,
         budget: Budget::Steps(steps),
         lr,
         weight_decay: 0.0,
+        threads,
         ..TrainConfig::default()
     };
     Trainer::new(model, config, train, data).unwrap()
@@ -110,6 +124,58 @@ fn weights_of(trainer: &Trainer) -> std::collections::BTreeMap<String, Vec<f32>>
             TensorValues::I64(_) => None,
         })
         .collect()
+}
+
+/// Every parameter's gradient, by weight name order of the visit.
+fn gradients_of(trainer: &Trainer, grads: &GradientsParams) -> Vec<Vec<f32>> {
+    struct Collect<'a> {
+        grads: &'a GradientsParams,
+        out: Vec<Vec<f32>>,
+    }
+    impl ModuleVisitor for Collect<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(param.id) {
+                self.out.push(g.into_data().try_into_vec::<f32>().unwrap());
+            }
+        }
+    }
+    let mut collect = Collect {
+        grads,
+        out: Vec::new(),
+    };
+    trainer.model().visit(&mut collect);
+    collect.out
+}
+
+#[test]
+fn a_batch_split_over_threads_has_the_whole_batchs_gradient() {
+    // Batch 3 (3 sequences of 2 steps) on one thread, then on two (shards of 2 and 1) and
+    // three: the same loss and the same gradient for every parameter.
+    let dir = tempfile::tempdir().unwrap();
+    let path = small_mcap(dir.path(), 7);
+    let one = tiny_trainer_with(&path, 1, 1e-3, 2, 3, 1);
+    let (loss, grads) = one.gradients().unwrap();
+    let expected = gradients_of(&one, &grads);
+    assert!(expected.len() > 100, "{} gradients", expected.len());
+    for threads in [2, 3] {
+        let split = tiny_trainer_with(&path, 1, 1e-3, 2, 3, threads);
+        let (l, g) = split.gradients().unwrap();
+        assert!(
+            (l.total - loss.total).abs() <= 1e-5 * loss.total,
+            "{l:?} vs {loss:?}"
+        );
+        assert!((l.gradient - loss.gradient).abs() <= 1e-5 * loss.gradient.max(1e-6));
+        let got = gradients_of(&split, &g);
+        assert_eq!(got.len(), expected.len());
+        for (i, (a, b)) in expected.iter().zip(&got).enumerate() {
+            let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+            let diff = common::max_abs_diff(a, b);
+            assert!(
+                diff <= 2e-4 * scale,
+                "parameter {i}, {threads} threads: {diff} (max {scale})"
+            );
+        }
+    }
 }
 
 #[test]

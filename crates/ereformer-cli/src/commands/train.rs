@@ -77,6 +77,11 @@ pub struct TrainArgs {
     /// Seeds the sequence order and the augmentations.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Threads a batch is split over, each running forward and backward on its sequences
+    /// (the gradient is the whole batch's either way); default: one per core, at most one per
+    /// sequence of the batch.
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
     /// Validate every N steps (and at the end).
     #[arg(long, value_name = "N")]
     pub val_every: Option<u64>,
@@ -191,6 +196,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
         weight_decay: args.weight_decay,
         grad_clip: (args.grad_clip > 0.0).then_some(args.grad_clip),
         seed: args.seed,
+        threads: args.threads.unwrap_or(0),
         ..TrainConfig::default()
     };
     let items: usize = data.recordings.iter().map(|r| r.items.len()).sum();

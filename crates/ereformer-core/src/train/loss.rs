@@ -37,21 +37,43 @@ impl Default for LossConfig {
 /// `SI_t = w·sqrt(mean(δ²) − λ·mean(δ)²)` with `δ = p − y` over the pixels where `0 < y < 1`
 /// (strict), pooled over the whole batch. A scalar `[1]`.
 pub fn scale_invariant(pred: Tensor<4>, target: Tensor<4>, config: &LossConfig) -> Tensor<1> {
-    let valid = target
-        .clone()
-        .greater_elem(0.0)
-        .bool_and(target.clone().lower_elem(1.0));
-    let weight = valid.clone().float();
-    let count = weight.clone().sum().clamp_min(1.0);
-    let delta = (pred - target.mask_fill(valid.bool_not(), 0.0)) * weight;
-    let mean_sq = delta.clone().square().sum() / count.clone();
-    let mean = delta.sum() / count;
+    let sums = SiSums::new(pred, target);
+    let count = sums.count.clamp_min(1.0);
+    let mean_sq = sums.delta_sq / count.clone();
+    let mean = sums.delta / count;
     // The floor keeps the square root differentiable when every δ is equal (the value is
     // then 0 either way); the reference has none and would give NaN gradients there.
     (mean_sq - mean.square().mul_scalar(config.lambda))
-        .clamp_min(1e-12)
+        .clamp_min(SI_FLOOR)
         .sqrt()
         .mul_scalar(config.si_weight)
+}
+
+/// Floor of `mean(δ²) − λ·mean(δ)²` under the square root.
+const SI_FLOOR: f64 = 1e-12;
+
+/// The sums the scale-invariant term pools: `Σδ` and `Σδ²` over the valid pixels, and their
+/// number (not differentiable).
+struct SiSums {
+    delta: Tensor<1>,
+    delta_sq: Tensor<1>,
+    count: Tensor<1>,
+}
+
+impl SiSums {
+    fn new(pred: Tensor<4>, target: Tensor<4>) -> Self {
+        let valid = target
+            .clone()
+            .greater_elem(0.0)
+            .bool_and(target.clone().lower_elem(1.0));
+        let weight = valid.clone().float();
+        let delta = (pred - target.mask_fill(valid.bool_not(), 0.0)) * weight.clone();
+        Self {
+            delta_sq: delta.clone().square().sum(),
+            delta: delta.sum(),
+            count: weight.sum(),
+        }
+    }
 }
 
 /// `G_t`: for each pooling factor k, `AvgPool(k)(δ)` with `δ = p − y` (no mask), its Sobel
@@ -60,13 +82,39 @@ pub fn scale_invariant(pred: Tensor<4>, target: Tensor<4>, config: &LossConfig) 
 /// over the factors. Factors that pool the map to nothing are left out. A scalar `[1]`.
 pub fn multi_scale_gradient(pred: Tensor<4>, target: Tensor<4>, config: &LossConfig) -> Tensor<1> {
     let device = pred.device();
-    let [batch, _, height, width] = pred.dims();
+    let batch = pred.dims()[0];
+    let scales = gradient_sums(pred, target, config);
+    let used = scales.len();
+    let mut total: Option<Tensor<1>> = None;
+    for s in scales {
+        let term = (s.abs / s.count.clamp_min(1.0)).mul_scalar((batch * 2) as f64);
+        total = Some(match total {
+            Some(t) => t + term,
+            None => term,
+        });
+    }
+    match total {
+        Some(t) => t.div_scalar(used as f64),
+        None => Tensor::zeros([1], &device),
+    }
+}
+
+/// One pooling factor's share of the gradient loss: `Σ|g|` over the gradient entries that
+/// are not NaN, and their number (not differentiable).
+struct GradientSums {
+    abs: Tensor<1>,
+    count: Tensor<1>,
+}
+
+/// The sums of [`multi_scale_gradient`], one per pooling factor that leaves a map.
+fn gradient_sums(pred: Tensor<4>, target: Tensor<4>, config: &LossConfig) -> Vec<GradientSums> {
+    let device = pred.device();
+    let [_, _, height, width] = pred.dims();
     let known = target.clone().is_nan().bool_not();
     let delta = (pred - target.mask_fill(known.clone().bool_not(), 0.0)) * known.clone().float();
     let known = known.float();
     let sobel = sobel_kernels(&device);
-    let mut total: Option<Tensor<1>> = None;
-    let mut used = 0usize;
+    let mut scales = Vec::new();
     for &k in &config.gradient_scales {
         if height / k == 0 || width / k == 0 {
             continue;
@@ -95,19 +143,12 @@ pub fn multi_scale_gradient(pred: Tensor<4>, target: Tensor<4>, config: &LossCon
         .greater_elem(1.0 - 1e-4)
         .float();
         let ok = Tensor::cat(vec![ok.clone(), ok], 1);
-        let count = ok.clone().sum().clamp_min(1.0);
-        let term = (grad.abs() * ok).sum() / count;
-        let term = term.mul_scalar((batch * 2) as f64);
-        total = Some(match total {
-            Some(t) => t + term,
-            None => term,
+        scales.push(GradientSums {
+            abs: (grad.abs() * ok.clone()).sum(),
+            count: ok.sum(),
         });
-        used += 1;
     }
-    match total {
-        Some(t) => t.div_scalar(used as f64),
-        None => Tensor::zeros([1], &device),
-    }
+    scales
 }
 
 /// Sobel x and y as a `[2, 1, 3, 3]` correlation kernel, each divided by 8 (kornia's
@@ -174,6 +215,193 @@ impl SequenceLossBuilder {
             scale_invariant: si,
             gradient: grad,
         })
+    }
+}
+
+/// One shard's loss sums (a shard: some of a batch's sequences), step by step, still
+/// attached to the shard's graph.
+///
+/// Both terms pool over the whole batch (`mean(δ)` under a square root; the gradient entries'
+/// count), so a shard has no loss of its own to differentiate. Its sums' values
+/// ([`ShardLoss::values`]) are added up over the shards into a [`PooledLoss`], whose
+/// [`PooledLoss::surrogate`] is a linear function of the shard's sums with exactly the gradient
+/// the whole batch's loss has with respect to the shard's predictions. Shards can then run
+/// forward and backward on threads of their own and their parameter gradients add up to those
+/// of one pass over the whole batch.
+#[derive(Default)]
+pub struct ShardLoss {
+    steps: Vec<(SiSums, Vec<GradientSums>)>,
+}
+
+impl ShardLoss {
+    pub fn add(&mut self, pred: Tensor<4>, target: Tensor<4>, config: &LossConfig) {
+        let si = SiSums::new(pred.clone(), target.clone());
+        self.steps.push((si, gradient_sums(pred, target, config)));
+    }
+
+    /// The sums as numbers, to be pooled with the other shards'.
+    pub fn values(&self) -> ShardValues {
+        let read = |t: &Tensor<1>| {
+            t.clone()
+                .into_data()
+                .convert::<f64>()
+                .try_into_vec::<f64>()
+                .ok()
+                .and_then(|v| v.first().copied())
+                .unwrap_or(f64::NAN)
+        };
+        ShardValues {
+            steps: self
+                .steps
+                .iter()
+                .map(|(si, grad)| StepValues {
+                    delta: read(&si.delta),
+                    delta_sq: read(&si.delta_sq),
+                    count: read(&si.count),
+                    gradient: grad
+                        .iter()
+                        .map(|g| [read(&g.abs), read(&g.count)])
+                        .collect(),
+                })
+                .collect(),
+        }
+    }
+}
+
+/// The values of a [`ShardLoss`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShardValues {
+    steps: Vec<StepValues>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+struct StepValues {
+    delta: f64,
+    delta_sq: f64,
+    count: f64,
+    /// `[Σ|g|, count]` per pooling factor used.
+    gradient: Vec<[f64; 2]>,
+}
+
+/// A sequence loss's value, its two terms kept apart for the log.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossValues {
+    pub total: f64,
+    pub scale_invariant: f64,
+    pub gradient: f64,
+}
+
+/// The whole batch's loss sums: every shard's added up.
+#[derive(Debug, Clone)]
+pub struct PooledLoss {
+    /// Sequences in the whole batch (the gradient term's `B`).
+    batch: usize,
+    steps: Vec<StepValues>,
+}
+
+impl PooledLoss {
+    /// `None` without steps, or when the shards disagree on the steps or the pooling factors.
+    pub fn new(batch: usize, shards: &[ShardValues]) -> Option<Self> {
+        let (first, rest) = shards.split_first()?;
+        if first.steps.is_empty() {
+            return None;
+        }
+        let mut steps = first.steps.clone();
+        for shard in rest {
+            if shard.steps.len() != steps.len() {
+                return None;
+            }
+            for (sum, s) in steps.iter_mut().zip(&shard.steps) {
+                if s.gradient.len() != sum.gradient.len() {
+                    return None;
+                }
+                sum.delta += s.delta;
+                sum.delta_sq += s.delta_sq;
+                sum.count += s.count;
+                for (g, h) in sum.gradient.iter_mut().zip(&s.gradient) {
+                    g[0] += h[0];
+                    g[1] += h[1];
+                }
+            }
+        }
+        Some(Self { batch, steps })
+    }
+
+    /// `mean(δ)` and `mean(δ²) − λ·mean(δ)²` of a step, and the count they divide by.
+    fn si_moments(step: &StepValues, config: &LossConfig) -> (f64, f64, f64) {
+        let count = step.count.max(1.0);
+        let mean = step.delta / count;
+        (
+            mean,
+            step.delta_sq / count - config.lambda * mean * mean,
+            count,
+        )
+    }
+
+    /// `Σ_t SI_t / L + g·Σ_t G_t / L` of the whole batch, as [`scale_invariant`] and
+    /// [`multi_scale_gradient`] compute it on one pass.
+    pub fn value(&self, config: &LossConfig) -> LossValues {
+        let n = self.steps.len() as f64;
+        let (mut si, mut grad) = (0.0, 0.0);
+        for step in &self.steps {
+            let (_, var, _) = Self::si_moments(step, config);
+            si += config.si_weight * var.max(SI_FLOOR).sqrt();
+            grad += self.gradient_term(step);
+        }
+        let (si, grad) = (si / n, grad / n);
+        LossValues {
+            total: si + config.gradient_weight * grad,
+            scale_invariant: si,
+            gradient: grad,
+        }
+    }
+
+    fn gradient_term(&self, step: &StepValues) -> f64 {
+        if step.gradient.is_empty() {
+            return 0.0;
+        }
+        let b2 = (self.batch * 2) as f64;
+        let sum: f64 = step
+            .gradient
+            .iter()
+            .map(|[abs, count]| abs / count.max(1.0) * b2)
+            .sum();
+        sum / step.gradient.len() as f64
+    }
+
+    /// A scalar whose gradient with respect to `shard`'s predictions is the whole batch's
+    /// loss's: each pooled quantity's derivative taken at the batch's values, times the
+    /// shard's sums. Its value means nothing.
+    pub fn surrogate(&self, shard: ShardLoss, config: &LossConfig) -> Option<Tensor<1>> {
+        if shard.steps.len() != self.steps.len() {
+            return None;
+        }
+        let n = self.steps.len() as f64;
+        let b2 = (self.batch * 2) as f64;
+        let mut total: Option<Tensor<1>> = None;
+        for ((si, grads), step) in shard.steps.into_iter().zip(&self.steps) {
+            // d(w·sqrt(v))/dv = w / (2·sqrt(v)); v = S2/N − λ(S1/N)²; 0 below the floor,
+            // where the clamp stops the gradient.
+            let (mean, var, count) = Self::si_moments(step, config);
+            let dv = if var > SI_FLOOR {
+                config.si_weight / (2.0 * var.sqrt()) / n
+            } else {
+                0.0
+            };
+            let mut term = si.delta_sq.mul_scalar(dv / count)
+                + si.delta
+                    .mul_scalar(-dv * 2.0 * config.lambda * mean / count);
+            let used = step.gradient.len() as f64;
+            for (g, [_, count]) in grads.into_iter().zip(&step.gradient) {
+                let w = config.gradient_weight * b2 / count.max(1.0) / used / n;
+                term = term + g.abs.mul_scalar(w);
+            }
+            total = Some(match total {
+                Some(t) => t + term,
+                None => term,
+            });
+        }
+        total
     }
 }
 
@@ -259,5 +487,118 @@ mod tests {
         let grad = scalar(loss.gradient);
         assert!((total - (si + 0.25 * grad)).abs() < 1e-6);
         assert!(grad > 0.0);
+    }
+
+    /// Pseudo-random values in [-0.2, 1.2) with some NaN, fixed by `seed`.
+    fn values(n: usize, seed: u32, nan_every: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                let h = (i as u32)
+                    .wrapping_mul(2_654_435_761)
+                    .wrapping_add(seed.wrapping_mul(40_503));
+                if nan_every > 0 && i % nan_every == 3 {
+                    f32::NAN
+                } else {
+                    (h >> 8) as f32 / (1u32 << 24) as f32 * 1.4 - 0.2
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn shards_get_the_whole_batchs_gradient() {
+        // A batch of 3 maps of 16×16 over 2 steps, with targets outside (0, 1) and NaN:
+        // the loss of one pass over the batch against the same batch cut into shards of 2 and 1.
+        let device = Device::flex().autodiff();
+        let config = LossConfig::default();
+        let (b, h, w) = (3, 16, 16);
+        let n = h * w;
+        let tensor = |v: Vec<f32>, b: usize| {
+            Tensor::<4>::from_data(TensorData::new(v, [b, 1, h, w]), &device)
+        };
+        let preds: Vec<Vec<f32>> = (0..2).map(|t| values(b * n, 10 + t, 0)).collect();
+        let targets: Vec<Vec<f32>> = (0..2).map(|t| values(b * n, 20 + t, 37)).collect();
+
+        let whole: Vec<Tensor<4>> = preds
+            .iter()
+            .map(|p| tensor(p.clone(), b).require_grad())
+            .collect();
+        let mut builder = SequenceLossBuilder::default();
+        for (p, y) in whole.iter().zip(&targets) {
+            builder.add(p.clone(), tensor(y.clone(), b), &config);
+        }
+        let loss = builder.finish(&config).unwrap();
+        let expected_total = scalar(loss.total.clone());
+        let grads = loss.total.backward();
+        let expected: Vec<Vec<f32>> = whole
+            .iter()
+            .map(|p| {
+                p.grad(&grads)
+                    .unwrap()
+                    .into_data()
+                    .try_into_vec::<f32>()
+                    .unwrap()
+            })
+            .collect();
+
+        let cuts = [(0, 2), (2, 3)];
+        let mut shard_preds = Vec::new();
+        let mut shards = Vec::new();
+        for &(lo, hi) in &cuts {
+            let mut shard = ShardLoss::default();
+            let ps: Vec<Tensor<4>> = (0..2)
+                .map(|t| tensor(preds[t][lo * n..hi * n].to_vec(), hi - lo).require_grad())
+                .collect();
+            for (t, p) in ps.iter().enumerate() {
+                shard.add(
+                    p.clone(),
+                    tensor(targets[t][lo * n..hi * n].to_vec(), hi - lo),
+                    &config,
+                );
+            }
+            shard_preds.push(ps);
+            shards.push(shard);
+        }
+        let values: Vec<ShardValues> = shards.iter().map(ShardLoss::values).collect();
+        let pooled = PooledLoss::new(b, &values).unwrap();
+        let v = pooled.value(&config);
+        assert!(
+            (v.total - expected_total).abs() < 1e-5 * expected_total,
+            "{} vs {expected_total}",
+            v.total
+        );
+        assert!((v.total - (v.scale_invariant + 0.25 * v.gradient)).abs() < 1e-9);
+
+        for ((&(lo, hi), shard), ps) in cuts.iter().zip(shards).zip(&shard_preds) {
+            let grads = pooled.surrogate(shard, &config).unwrap().backward();
+            for (t, p) in ps.iter().enumerate() {
+                let got = p
+                    .grad(&grads)
+                    .unwrap()
+                    .into_data()
+                    .try_into_vec::<f32>()
+                    .unwrap();
+                let want = &expected[t][lo * n..hi * n];
+                let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+                assert!(scale > 0.0);
+                for (g, e) in got.iter().zip(want) {
+                    assert!((g - e).abs() <= 1e-4 * scale, "step {t}: {g} vs {e}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pooling_refuses_shards_that_disagree() {
+        let config = LossConfig::default();
+        let t = map(&[0.5; 16], 4, 4);
+        let mut one = ShardLoss::default();
+        one.add(t.clone(), t.clone(), &config);
+        let mut two = ShardLoss::default();
+        two.add(t.clone(), t.clone(), &config);
+        two.add(t.clone(), t.clone(), &config);
+        assert!(PooledLoss::new(2, &[one.values(), two.values()]).is_none());
+        assert!(PooledLoss::new(1, &[]).is_none());
+        assert!(PooledLoss::new(1, &[ShardLoss::default().values()]).is_none());
     }
 }

@@ -20,7 +20,7 @@ use std::path::PathBuf;
 
 pub use checkpoint::TrainState;
 pub use dataset::{DatasetConfig, Recording, TrainingSet};
-pub use loss::LossConfig;
+pub use loss::{LossConfig, LossValues};
 pub use run::{checkpoint_path, run, RunEvent, RunOptions};
 pub use schedule::OneCycle;
 pub use trainer::{StepStats, Trainer, Validation};
@@ -81,6 +81,10 @@ pub struct TrainConfig {
     pub loss: LossConfig,
     /// Seeds the sequence order and the augmentations.
     pub seed: u64,
+    /// Threads a batch is split over, each running forward and backward on its share of the
+    /// sequences (the gradients are the whole batch's either way; only the rounding differs).
+    /// 0: one per core, at most one per sequence.
+    pub threads: usize,
 }
 
 impl Default for TrainConfig {
@@ -98,6 +102,7 @@ impl Default for TrainConfig {
             grad_clip: Some(0.1),
             loss: LossConfig::default(),
             seed: 0,
+            threads: 0,
         }
     }
 }

@@ -7,8 +7,12 @@ use ndarray::Array2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::dataset::{epoch_order, mix, Augmentation, Recording, SequenceRef, TrainingSet};
-use super::loss::SequenceLossBuilder;
+use std::sync::{mpsc, Arc};
+
+use super::dataset::{epoch_order, mix, Augmentation, Batch, Recording, SequenceRef, TrainingSet};
+use super::loss::{
+    LossConfig, LossValues, PooledLoss, SequenceLossBuilder, ShardLoss, ShardValues,
+};
 use super::schedule::OneCycle;
 use super::{Budget, TrainConfig, TrainError};
 use crate::eval::{EmptyMask, EvalConfig, Evaluator, Metrics, Units};
@@ -161,35 +165,30 @@ impl Trainer {
             .collect()
     }
 
+    /// Threads a step's batch is split over.
+    fn threads(&self) -> usize {
+        let wanted = match self.config.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        };
+        wanted.clamp(1, self.config.batch_size.max(1))
+    }
+
     /// One optimiser step: forward through the L steps of a batch with the state reset before
     /// the first and carried through the rest, one backward, clipping, AdamW.
+    ///
+    /// The batch's sequences are split over [`TrainConfig::threads`] threads; each runs its
+    /// share forward and backward on a graph of its own, differentiating the share's part of
+    /// the whole batch's loss ([`PooledLoss::surrogate`]), and the gradients are added up.
     pub fn step(&mut self) -> Result<StepStats, TrainError> {
         let step = self.step;
-        let batch = self.data.batch(&self.picks(step));
-        let shape4 = |c: usize| [batch.batch, c, batch.height, batch.width];
-        // The resized position embeddings depend on the parameters: rebuilt every step so
-        // that their gradients reach `pos_embed_i`.
-        let res = self.model.resolution(batch.height, batch.width);
-        let mut state = RecurrentState::default();
-        let mut loss = SequenceLossBuilder::default();
-        for s in batch.steps {
-            let x = Tensor::<4>::from_data(
-                TensorData::new(s.input, shape4(batch.channels)),
-                &self.device,
-            );
-            let y = Tensor::<4>::from_data(TensorData::new(s.target, shape4(1)), &self.device);
-            let (pred, next) = self.model.forward(x, &state, &res, None);
-            state = next;
-            loss.add(pred, y, &self.config.loss);
+        let (values, mut grads) = self.gradients()?;
+        if !values.total.is_finite() {
+            return Err(TrainError::NonFinite {
+                step,
+                value: values.total,
+            });
         }
-        let loss = loss
-            .finish(&self.config.loss)
-            .ok_or_else(|| TrainError::Config("a sequence needs at least one step".into()))?;
-        let value = scalar(&loss.total);
-        if !value.is_finite() {
-            return Err(TrainError::NonFinite { step, value });
-        }
-        let mut grads = GradientsParams::from_grads(loss.total.backward(), &self.model);
         let grad_norm = clip_global_norm(&self.model, &mut grads, self.config.grad_clip);
         let lr = self.schedule.lr(step);
         self.model = self.optim.step(lr, self.model.clone(), grads);
@@ -198,10 +197,88 @@ impl Trainer {
             step,
             epoch: step / self.steps_per_epoch(),
             lr,
-            loss: value,
-            scale_invariant: scalar(&loss.scale_invariant),
-            gradient: scalar(&loss.gradient),
+            loss: values.total,
+            scale_invariant: values.scale_invariant,
+            gradient: values.gradient,
             grad_norm,
+        })
+    }
+
+    /// The loss of the next step's batch and its gradient with respect to every parameter,
+    /// before clipping; nothing is updated.
+    pub fn gradients(&self) -> Result<(LossValues, GradientsParams), TrainError> {
+        let picks = self.picks(self.step);
+        let per_thread = picks.len().div_ceil(self.threads());
+        let shards: Vec<Batch> = picks
+            .chunks(per_thread)
+            .map(|c| self.data.batch(c))
+            .collect();
+        let no_steps = || TrainError::Config("a sequence needs at least one step".into());
+        std::thread::scope(|scope| {
+            let mut workers = Vec::new();
+            for shard in shards {
+                let (values_tx, values_rx) = mpsc::channel();
+                let (pooled_tx, pooled_rx) = mpsc::channel::<Arc<PooledLoss>>();
+                // Fresh leaves: every parameter of `self.model` is the root of a graph of its
+                // own, which the shards' graphs would otherwise be merged into (and their
+                // backward passes serialised on its lock). The ids stay, so the gradients
+                // still name `self.model`'s parameters.
+                let model = self.model.clone().fork(&self.device);
+                let (device, loss_config) = (self.device.clone(), self.config.loss);
+                let work = move || -> Result<GradientsParams, TrainError> {
+                    let loss = shard_forward(&model, shard, &device, &loss_config);
+                    // The main thread hangs up when another shard failed.
+                    let _ = values_tx.send(loss.values());
+                    let Ok(pooled) = pooled_rx.recv() else {
+                        return Err(TrainError::Config("another shard failed".into()));
+                    };
+                    let surrogate = pooled.surrogate(loss, &loss_config).ok_or_else(no_steps)?;
+                    Ok(GradientsParams::from_grads(surrogate.backward(), &model))
+                };
+                let handle = std::thread::Builder::new()
+                    .name("ereformer-train".into())
+                    .stack_size(WORKER_STACK)
+                    .spawn_scoped(scope, work)
+                    .map_err(|e| TrainError::Config(format!("starting a training thread: {e}")))?;
+                workers.push((handle, values_rx, pooled_tx));
+            }
+            let values: Vec<ShardValues> = workers
+                .iter()
+                .filter_map(|(_, rx, _)| rx.recv().ok())
+                .collect();
+            let pooled = (values.len() == workers.len())
+                .then(|| PooledLoss::new(picks.len(), &values))
+                .flatten()
+                .map(Arc::new);
+            if let Some(pooled) = &pooled {
+                for (_, _, tx) in &workers {
+                    let _ = tx.send(pooled.clone());
+                }
+            }
+            let mut total: Option<GradientsParams> = None;
+            let mut failure = None;
+            for (handle, rx, tx) in workers {
+                drop((rx, tx));
+                match handle.join() {
+                    Ok(Ok(g)) => {
+                        total = Some(match total {
+                            Some(sum) => add_gradients(&self.model, sum, g),
+                            None => g,
+                        })
+                    }
+                    Ok(Err(e)) => failure = failure.or(Some(e)),
+                    Err(_) => {
+                        failure = failure.or(Some(TrainError::Config(
+                            "a training thread panicked".into(),
+                        )))
+                    }
+                }
+            }
+            if let Some(e) = failure {
+                return Err(e);
+            }
+            let pooled = pooled.ok_or_else(no_steps)?;
+            Ok((pooled.value(&self.config.loss), total.ok_or_else(no_steps)?))
         })
     }
 
@@ -276,6 +353,62 @@ impl Trainer {
             loss: loss_sum / frames.max(1) as f64,
         })
     }
+}
+
+/// Stack of a training thread: burn's backward walks the graph of L steps.
+const WORKER_STACK: usize = 64 << 20;
+
+/// A shard's L steps forward, the state reset before the first and carried through the rest.
+fn shard_forward(
+    model: &Ereformer,
+    batch: Batch,
+    device: &Device,
+    config: &LossConfig,
+) -> ShardLoss {
+    let shape4 = |c: usize| [batch.batch, c, batch.height, batch.width];
+    // The resized position embeddings depend on the parameters: rebuilt on every graph so
+    // that their gradients reach `pos_embed_i`.
+    let res = model.resolution(batch.height, batch.width);
+    let mut state = RecurrentState::default();
+    let mut loss = ShardLoss::default();
+    for s in batch.steps {
+        let x = Tensor::<4>::from_data(TensorData::new(s.input, shape4(batch.channels)), device);
+        let y = Tensor::<4>::from_data(TensorData::new(s.target, shape4(1)), device);
+        let (pred, next) = model.forward(x, &state, &res, None);
+        state = next;
+        loss.add(pred, y, config);
+    }
+    loss
+}
+
+/// `a + b`, parameter by parameter.
+fn add_gradients(
+    model: &Ereformer,
+    mut a: GradientsParams,
+    mut b: GradientsParams,
+) -> GradientsParams {
+    struct Add<'a> {
+        a: &'a mut GradientsParams,
+        b: &'a mut GradientsParams,
+    }
+    impl ModuleMapper for Add<'_> {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let sum = match (self.a.remove::<D>(param.id), self.b.remove::<D>(param.id)) {
+                (Some(x), Some(y)) => Some(x + y),
+                (x, y) => x.or(y),
+            };
+            if let Some(g) = sum {
+                self.a.register(param.id, g);
+            }
+            param
+        }
+    }
+    // Only the gradients change; the mapped copy of the network is dropped.
+    let _ = model.clone().map(&mut Add {
+        a: &mut a,
+        b: &mut b,
+    });
+    a
 }
 
 fn scalar(t: &Tensor<1>) -> f64 {
