@@ -6,7 +6,7 @@ use std::cell::RefCell;
 use rayon::prelude::*;
 
 use super::gemm::{gemm_serial, Mat};
-use super::kernels::{layer_norm_row, softmax_row};
+use super::kernels::{layer_norm_row, softmax_in_place, softmax_row};
 use crate::model::grid::{relative_position_index, Grid};
 
 /// Marks a padded window slot (its input is exactly zero, quirk 3).
@@ -225,7 +225,7 @@ fn window_heads<const D: usize>(
                         }
                     }
                 }
-                softmax_inline(srow);
+                softmax_in_place(srow);
             }
             i += 4;
         }
@@ -248,20 +248,6 @@ fn window_heads<const D: usize>(
             }
             i += 8;
         }
-    }
-}
-
-#[inline(always)]
-fn softmax_inline(x: &mut [f32]) {
-    let max = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-    let mut sum = 0.0f32;
-    for v in x.iter_mut() {
-        *v = super::kernels::exp(*v - max);
-        sum += *v;
-    }
-    let inv = 1.0 / sum;
-    for v in x.iter_mut() {
-        *v *= inv;
     }
 }
 
@@ -356,7 +342,7 @@ unsafe fn window_heads_d32_avx2(
                         }
                     }
                 }
-                softmax_inline(srow);
+                softmax_in_place(srow);
             }
             i += 2;
         }

@@ -46,7 +46,7 @@ fn rows_per_task(cols: usize) -> usize {
 }
 
 /// `e^x` in f32 (Cephes' `expf`: range reduction by ln 2 and a degree-6 polynomial; ≤ 2 ulp),
-/// branch-free so that loops over it vectorise.
+/// branch-free so that loops over it vectorise. NaN stays NaN.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
@@ -59,8 +59,57 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 5.000_000_1e-1;
     let y = p * r * r + r + 1.0;
-    let scale = f32::from_bits((((n as i32) + 127) as u32) << 23);
+    // 2ⁿ from n's bits: adding 1.5·2²³ puts the integer n (|n| ≤ 127 here) in the low mantissa
+    // bits. `n as i32` would do the same but saturates, which LLVM does not vectorise.
+    let n_bits = (n + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000);
+    let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
     y * scale
+}
+
+/// `Σ f(x)` over eight partial sums: a sequential f32 sum does not vectorise (LLVM keeps the
+/// order of a strict floating-point reduction), eight independent lanes do.
+#[inline(always)]
+pub fn sum_lanes(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for l in 0..8 {
+            acc[l] += f(c[l]);
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// The largest value, over eight lanes (as [`sum_lanes`]).
+#[inline(always)]
+pub fn max_lanes(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for l in 0..8 {
+            acc[l] = acc[l].max(c[l]);
+        }
+    }
+    let tail = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    acc.iter().fold(tail, |m, &v| m.max(v))
+}
+
+/// Softmax of one row in place; inlined into the attention kernels so that it is compiled
+/// for their target features.
+#[inline(always)]
+pub fn softmax_in_place(x: &mut [f32]) {
+    let max = max_lanes(x);
+    for v in x.iter_mut() {
+        *v = exp(*v - max);
+    }
+    let inv = 1.0 / sum_lanes(x, |v| v);
+    for v in x.iter_mut() {
+        *v *= inv;
+    }
 }
 
 /// `erf(x)` in f32 (the rational approximation Eigen and XLA use; ~1 ulp on [−4, 4], ±1 beyond).
@@ -125,8 +174,8 @@ dispatch! {
     /// Layer norm of one row into `out` (biased variance, two passes).
     pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
         let n = x.len() as f32;
-        let mean = x.iter().sum::<f32>() / n;
-        let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        let mean = sum_lanes(x, |v| v) / n;
+        let var = sum_lanes(x, |v| (v - mean) * (v - mean)) / n;
         let inv = 1.0 / (var + eps).sqrt();
         for (((o, &v), &g), &b) in out.iter_mut().zip(x).zip(gamma).zip(beta) {
             *o = (v - mean) * inv * g + b;
@@ -137,16 +186,7 @@ dispatch! {
 dispatch! {
     /// Softmax of one row in place.
     pub fn softmax_row(x: &mut [f32]) {
-        let max = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-        let mut sum = 0.0f32;
-        for v in x.iter_mut() {
-            *v = exp(*v - max);
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        for v in x.iter_mut() {
-            *v *= inv;
-        }
+        softmax_in_place(x)
     }
 }
 
@@ -258,6 +298,17 @@ mod tests {
             x += 0.0137;
         }
         assert!(worst < 5e-7, "exp relative error {worst}");
+        // The ends of the range (2ⁿ from n = −126 to 127), beyond it clamped, NaN kept.
+        for x in [-87.0f32, -86.5, 87.5, 88.0] {
+            let rel = ((exp(x) as f64) - (x as f64).exp()).abs() / (x as f64).exp();
+            assert!(rel < 5e-7, "exp({x}): relative error {rel}");
+        }
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(-1000.0), exp(-87.0));
+        assert!(exp(f32::NAN).is_nan());
+        let mut row = [0.5f32, f32::NAN, 1.0];
+        softmax_in_place(&mut row);
+        assert!(row.iter().all(|v| v.is_nan()), "{row:?}");
     }
 
     #[test]
