@@ -218,6 +218,17 @@ impl SequenceLossBuilder {
     }
 }
 
+/// The value of a one-element tensor (NaN when it cannot be read back).
+pub(super) fn scalar(t: &Tensor<1>) -> f64 {
+    t.clone()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .ok()
+        .and_then(|v| v.first().copied())
+        .map_or(f64::NAN, f64::from)
+}
+
 /// One shard's loss sums (a shard: some of a batch's sequences), step by step, still
 /// attached to the shard's graph.
 ///
@@ -241,15 +252,7 @@ impl ShardLoss {
 
     /// The sums as numbers, to be pooled with the other shards'.
     pub fn values(&self) -> ShardValues {
-        let read = |t: &Tensor<1>| {
-            t.clone()
-                .into_data()
-                .convert::<f64>()
-                .try_into_vec::<f64>()
-                .ok()
-                .and_then(|v| v.first().copied())
-                .unwrap_or(f64::NAN)
-        };
+        let read = scalar;
         ShardValues {
             steps: self
                 .steps
@@ -418,7 +421,7 @@ mod tests {
     }
 
     fn scalar(t: Tensor<1>) -> f64 {
-        t.into_data().try_to_vec::<f32>().unwrap()[0] as f64
+        super::scalar(&t)
     }
 
     #[test]

@@ -11,7 +11,7 @@ use std::sync::{mpsc, Arc};
 
 use super::dataset::{epoch_order, mix, Augmentation, Batch, Recording, SequenceRef, TrainingSet};
 use super::loss::{
-    LossConfig, LossValues, PooledLoss, SequenceLossBuilder, ShardLoss, ShardValues,
+    scalar, LossConfig, LossValues, PooledLoss, SequenceLossBuilder, ShardLoss, ShardValues,
 };
 use super::schedule::OneCycle;
 use super::{Budget, TrainConfig, TrainError};
@@ -409,16 +409,6 @@ fn add_gradients(
         b: &mut b,
     });
     a
-}
-
-fn scalar(t: &Tensor<1>) -> f64 {
-    t.clone()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .ok()
-        .and_then(|v| v.first().copied())
-        .map_or(f64::NAN, f64::from)
 }
 
 /// PyTorch's `clip_grad_norm_(params, max_norm)`: one norm over every gradient, and every
