@@ -79,6 +79,9 @@ pub struct BenchReport {
     /// GEMM library of the native path's products other than linear layers (the linear
     /// layers always run the pre-packed kernel).
     pub gemm: String,
+    /// Native path: the instruction-set level its kernels run at (`avx512`, `avx2`,
+    /// `portable`; detected, capped by `EREFORMER_CPU_ISA`).
+    pub cpu_isa: Option<String>,
     pub steps: usize,
     pub median_ms: f64,
     pub p95_ms: f64,
@@ -231,6 +234,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         device: args.device.name().to_owned(),
         path: if native { "native" } else { "burn" }.to_owned(),
         gemm: format!("{:?}", args.gemm).to_lowercase(),
+        cpu_isa: native.then(|| ereformer_core::model::cpu::isa::isa().name().to_owned()),
         steps: args.steps,
         median_ms,
         p95_ms: percentile(&sorted, 0.95),
@@ -256,8 +260,18 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
 
 fn print_table(r: &BenchReport) {
     println!(
-        "ereformer bench: {} at {}x{} (batch {}) on {} ({} path, {} GEMM)",
-        r.preset, r.height, r.width, r.batch, r.device, r.path, r.gemm
+        "ereformer bench: {} at {}x{} (batch {}) on {} ({} path, {} GEMM{})",
+        r.preset,
+        r.height,
+        r.width,
+        r.batch,
+        r.device,
+        r.path,
+        r.gemm,
+        r.cpu_isa
+            .as_deref()
+            .map(|isa| format!(", {isa} kernels"))
+            .unwrap_or_default()
     );
     println!("  steps          {}", r.steps);
     println!(

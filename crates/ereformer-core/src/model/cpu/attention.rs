@@ -396,9 +396,11 @@ fn window_heads_d32(
     bias: &[f32],
     mask: Option<&[f32]>,
 ) {
+    // With AVX-512 the portable kernel's 4 × 64 and 8 × 32 tiles are 16 of its 32 registers,
+    // so its AVX-512 compilation (picked by `dispatch!`) is the fast one there.
     #[cfg(target_arch = "x86_64")]
-    if super::gemm::has_avx2_fma() {
-        // SAFETY: AVX2 and FMA were detected; the kernel checks its slice bounds.
+    if super::isa::isa() == super::isa::Isa::Avx2 {
+        // SAFETY: `isa()` reported AVX2 and FMA; the kernel checks its slice bounds.
         return unsafe { window_heads_d32_avx2(base, o, m, c, heads, scale, bias, mask) };
     }
     window_heads_d32_portable(base, o, m, c, heads, scale, bias, mask)
@@ -503,7 +505,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn avx2_kernel_matches_the_portable_one() {
+    fn every_d32_kernel_matches_the_generic_one() {
         let (m, c, heads) = (49, 96, 3);
         let qkv: Vec<f32> = (0..m * 3 * c)
             .map(|i| (((i * 7919) % 1000) as f32 * 1e-3 - 0.5) * 2.0)
@@ -516,18 +518,36 @@ mod tests {
             .collect();
         for mk in [None, Some(&mask[..])] {
             for mm in [49, 16, 1, 33] {
-                let mut a = vec![0.0; m * c];
-                let mut b = vec![0.0; m * c];
                 let bias = &bias[..heads * mm * mm];
                 let mk = mk.map(|k| &k[..mm * mm]);
-                window_heads_d32_portable(&qkv, &mut a, mm, c, heads, 0.17, bias, mk);
-                window_heads_d32(&qkv, &mut b, mm, c, heads, 0.17, bias, mk);
-                let diff = a
-                    .iter()
-                    .zip(&b)
-                    .map(|(x, y)| (x - y).abs())
-                    .fold(0.0, f32::max);
-                assert!(diff < 1e-5, "m {mm}: {diff}");
+                // The generic kernel as compiled for baseline x86-64 is the reference.
+                let mut want = vec![0.0; m * c];
+                window_heads::<32>(&qkv, &mut want, mm, c, heads, 0.17, bias, mk);
+                let mut got = vec![vec![0.0; m * c]; 3];
+                // Its run-time dispatched compilation (AVX-512 where the CPU has it) …
+                window_heads_d32_portable(&qkv, &mut got[0], mm, c, heads, 0.17, bias, mk);
+                // … the kernel the network picks …
+                window_heads_d32(&qkv, &mut got[1], mm, c, heads, 0.17, bias, mk);
+                // … and the AVX2 kernel, whenever the CPU can run it.
+                #[cfg(target_arch = "x86_64")]
+                if crate::model::cpu::isa::detected() >= crate::model::cpu::isa::Isa::Avx2 {
+                    // SAFETY: AVX2 and FMA were detected.
+                    unsafe {
+                        window_heads_d32_avx2(&qkv, &mut got[2], mm, c, heads, 0.17, bias, mk)
+                    };
+                } else {
+                    got[2].clone_from(&want);
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                got[2].clone_from(&want);
+                for (which, g) in got.iter().enumerate() {
+                    let diff = want
+                        .iter()
+                        .zip(g)
+                        .map(|(x, y)| (x - y).abs())
+                        .fold(0.0, f32::max);
+                    assert!(diff < 1e-5, "kernel {which}, m {mm}: {diff}");
+                }
             }
         }
     }

@@ -10,6 +10,8 @@
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
+use super::isa::{isa, Isa};
+
 /// Which library runs the large products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GemmBackend {
@@ -415,44 +417,170 @@ unsafe fn micro_avx2(
     }
 }
 
-/// Whether the AVX2 + FMA micro-kernel can run here (detected once).
-pub(crate) fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::sync::OnceLock;
-        static HAS: OnceLock<bool> = OnceLock::new();
-        *HAS.get_or_init(|| {
-            std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-        })
+/// Rows of one AVX-512 micro-tile: 12 rows × 2 panels (32 columns) are 24 of its 32 registers,
+/// leaving room for the two panel rows and a broadcast.
+const MR512: usize = 12;
+
+/// `rows ≤ 12` rows × `PANELS` (1 or 2) adjacent panels of `C (+)= A·B` over `k` with
+/// AVX-512: per step of k, `PANELS` panel-row loads and 12 broadcasts feed `12·PANELS` FMAs.
+/// A tile of fewer rows repeats its first row and stores only `rows`; `cols` (≤ 16·PANELS)
+/// columns are stored, through masks at the edge.
+///
+/// # Safety
+/// The CPU must have AVX-512F; `a` must hold `rows` rows of `k` values at stride `lda`, `bp`
+/// `k` rows of `PANELS` panels `panel_stride` apart, and `c` `rows` rows of `cols` values at
+/// stride `ldc`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro_avx512<const PANELS: usize>(
+    rows: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    panel_stride: usize,
+    k: usize,
+    c: *mut f32,
+    ldc: usize,
+    cols: usize,
+    accumulate: bool,
+) {
+    use std::arch::x86_64::*;
+    let row = |r: usize| if r < rows { a.add(r * lda) } else { a };
+    let (a0, a1, a2, a3, a4, a5) = (row(0), row(1), row(2), row(3), row(4), row(5));
+    let (a6, a7, a8, a9, a10, a11) = (row(6), row(7), row(8), row(9), row(10), row(11));
+    let bq = bp.add(if PANELS == 2 { panel_stride } else { 0 });
+    let z = _mm512_setzero_ps();
+    let (mut c00, mut c10, mut c20, mut c30, mut c40, mut c50) = (z, z, z, z, z, z);
+    let (mut c60, mut c70, mut c80, mut c90, mut ca0, mut cb0) = (z, z, z, z, z, z);
+    let (mut c01, mut c11, mut c21, mut c31, mut c41, mut c51) = (z, z, z, z, z, z);
+    let (mut c61, mut c71, mut c81, mut c91, mut ca1, mut cb1) = (z, z, z, z, z, z);
+    macro_rules! step {
+        ($ar:ident, $lo:ident, $hi:ident, $kk:ident, $b0:ident, $b1:ident) => {
+            let v = _mm512_set1_ps(*$ar.add($kk));
+            $lo = _mm512_fmadd_ps(v, $b0, $lo);
+            if PANELS == 2 {
+                $hi = _mm512_fmadd_ps(v, $b1, $hi);
+            }
+        };
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+    for kk in 0..k {
+        let b0 = _mm512_loadu_ps(bp.add(kk * NB));
+        let b1 = if PANELS == 2 {
+            _mm512_loadu_ps(bq.add(kk * NB))
+        } else {
+            z
+        };
+        step!(a0, c00, c01, kk, b0, b1);
+        step!(a1, c10, c11, kk, b0, b1);
+        step!(a2, c20, c21, kk, b0, b1);
+        step!(a3, c30, c31, kk, b0, b1);
+        step!(a4, c40, c41, kk, b0, b1);
+        step!(a5, c50, c51, kk, b0, b1);
+        step!(a6, c60, c61, kk, b0, b1);
+        step!(a7, c70, c71, kk, b0, b1);
+        step!(a8, c80, c81, kk, b0, b1);
+        step!(a9, c90, c91, kk, b0, b1);
+        step!(a10, ca0, ca1, kk, b0, b1);
+        step!(a11, cb0, cb1, kk, b0, b1);
+    }
+    let acc = [
+        (c00, c01),
+        (c10, c11),
+        (c20, c21),
+        (c30, c31),
+        (c40, c41),
+        (c50, c51),
+        (c60, c61),
+        (c70, c71),
+        (c80, c81),
+        (c90, c91),
+        (ca0, ca1),
+        (cb0, cb1),
+    ];
+    let mask = |n: usize| -> __mmask16 { ((1u32 << n.min(NB)) - 1) as __mmask16 };
+    let (m0, m1) = (mask(cols), mask(cols.saturating_sub(NB)));
+    for (r, &(lo, hi)) in acc.iter().enumerate().take(rows) {
+        let out = c.add(r * ldc);
+        for (half, v, m) in [(0, lo, m0), (1, hi, m1)].into_iter().take(PANELS) {
+            let p = out.add(half * NB);
+            let v = if accumulate {
+                _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, p))
+            } else {
+                v
+            };
+            _mm512_mask_storeu_ps(p, m, v);
+        }
     }
 }
 
-/// One tile of `rows ≤ MR` rows: dispatches on the row count and the CPU.
+/// Rows of one micro-tile at `level`.
+fn tile_rows(level: Isa) -> usize {
+    if level == Isa::Avx512 {
+        MR512
+    } else {
+        MR
+    }
+}
+
+/// One tile of `rows ≤ tile_rows(level)` rows × `panels` (1 or 2) adjacent panels, `cols` of
+/// their columns stored: dispatches on the level and the row count. `bp` starts at the first
+/// panel's row of the product's first k; the second panel starts `panel_stride` later.
 #[allow(clippy::too_many_arguments)]
 fn tile(
-    avx2: bool,
+    level: Isa,
     rows: usize,
     a: &[f32],
     lda: usize,
     bp: &[f32],
+    panel_stride: usize,
+    panels: usize,
     k: usize,
     c: &mut [f32],
     ldc: usize,
     cols: usize,
     accumulate: bool,
 ) {
-    debug_assert!(rows >= 1 && rows <= MR);
-    debug_assert!(a.len() > (rows - 1) * lda + k - 1 && bp.len() >= k * NB);
-    debug_assert!(c.len() >= (rows - 1) * ldc + cols);
+    assert!(rows >= 1 && rows <= tile_rows(level) && (1..=2).contains(&panels));
+    assert!(cols > (panels - 1) * NB && cols <= panels * NB);
+    assert!(a.len() > (rows - 1) * lda + k - 1);
+    assert!(bp.len() >= (panels - 1) * panel_stride + k * NB);
+    assert!(c.len() >= (rows - 1) * ldc + cols);
     #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: AVX2/FMA were detected; the slices hold the rows and panel rows the kernel
-        // reads and the tile it writes (checked by the callers' bounds).
+    if level == Isa::Avx512 {
+        let (a, bp, c) = (a.as_ptr(), bp.as_ptr(), c.as_mut_ptr());
+        // SAFETY: `isa()` reported AVX-512; the slices hold the rows and panel rows the kernel
+        // reads and the tile it writes (asserted above).
+        unsafe {
+            if panels == 2 {
+                micro_avx512::<2>(rows, a, lda, bp, panel_stride, k, c, ldc, cols, accumulate)
+            } else {
+                micro_avx512::<1>(rows, a, lda, bp, panel_stride, k, c, ldc, cols, accumulate)
+            }
+        }
+        return;
+    }
+    if panels == 2 {
+        // Two 16-column tiles (AVX2 has registers for one).
+        tile(level, rows, a, lda, bp, 0, 1, k, c, ldc, NB, accumulate);
+        return tile(
+            level,
+            rows,
+            a,
+            lda,
+            &bp[panel_stride..],
+            0,
+            1,
+            k,
+            &mut c[NB..],
+            ldc,
+            cols - NB,
+            accumulate,
+        );
+    }
+    #[cfg(target_arch = "x86_64")]
+    if level == Isa::Avx2 {
+        // SAFETY: `isa()` reported AVX2 and FMA; bounds as asserted above.
         unsafe {
             micro_avx2(
                 rows,
@@ -468,8 +596,6 @@ fn tile(
         };
         return;
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = avx2;
     macro_rules! go {
         ($r:literal) => {
             micro_portable::<$r>(a, lda, bp, k, c, ldc, cols, accumulate)
@@ -525,7 +651,10 @@ pub fn packed_gemm_rows(
         }
         return;
     }
-    let avx2 = has_avx2_fma();
+    let level = isa();
+    // AVX-512 tiles span two panels; a task's panel group then holds whole pairs.
+    let pair = if level == Isa::Avx512 { 2 } else { 1 };
+    let mr = tile_rows(level);
     let panels = n.div_ceil(NB);
     let row_blocks = m.div_ceil(MC);
     let workers = if threads && 2 * m * n * k >= 1 << 21 {
@@ -535,28 +664,46 @@ pub fn packed_gemm_rows(
     };
     // Enough tasks for the workers, splitting the panels only when the rows are too few.
     let panel_groups = (2 * workers).div_ceil(row_blocks).clamp(1, panels);
-    let per_group = panels.div_ceil(panel_groups);
+    let per_group = panels.div_ceil(panel_groups).next_multiple_of(pair);
     let panel_groups = panels.div_ceil(per_group);
+    let panel_stride = pb.k * NB;
     let cptr = SendPtr(c.as_mut_ptr());
     let c_len = c.len();
     let run = |task: usize| {
         let (rb, g) = (task / panel_groups, task % panel_groups);
         let r0 = rb * MC;
         let rows = MC.min(m - r0);
-        for p in g * per_group..((g + 1) * per_group).min(panels) {
-            let cols = NB.min(n - p * NB);
-            let bp = &pb.panels[(p * pb.k + from) * NB..(p * pb.k + from + k) * NB];
+        let (mut p, end) = (g * per_group, ((g + 1) * per_group).min(panels));
+        while p < end {
+            let span = pair.min(end - p);
+            let cols = (span * NB).min(n - p * NB);
+            let start = (p * pb.k + from) * NB;
+            let bp = &pb.panels[start..start + (span - 1) * panel_stride + k * NB];
             let mut r = 0;
             while r < rows {
-                let tr = MR.min(rows - r);
+                let tr = mr.min(rows - r);
                 let at = (r0 + r) * lda;
                 let ct = (r0 + r) * ldc + p * NB;
                 // SAFETY: tasks write disjoint tiles (distinct row blocks or panels) of C, all
                 // inside `c` (bounds checked above); C is not read by anyone else meanwhile.
                 let cs = unsafe { std::slice::from_raw_parts_mut(cptr.get().add(ct), c_len - ct) };
-                tile(avx2, tr, &a[at..], lda, bp, k, cs, ldc, cols, accumulate);
+                tile(
+                    level,
+                    tr,
+                    &a[at..],
+                    lda,
+                    bp,
+                    panel_stride,
+                    span,
+                    k,
+                    cs,
+                    ldc,
+                    cols,
+                    accumulate,
+                );
                 r += tr;
             }
+            p += span;
         }
     };
     let tasks = row_blocks * panel_groups;
@@ -741,34 +888,63 @@ mod tests {
     }
 
     #[test]
-    fn portable_tile_matches_the_avx2_tile() {
-        let (k, n) = (37, 16);
-        let a: Vec<f32> = (0..MR * k).map(|i| (i % 11) as f32 * 0.3 - 1.0).collect();
+    fn every_level_computes_the_same_tiles() {
+        // All rows counts of both tile heights, one and two panels, full and ragged columns,
+        // overwrite and accumulate, at every level this CPU has, against the portable tile.
+        let (k, n) = (37, 32);
+        let rows_max = MR512;
+        let a: Vec<f32> = (0..rows_max * k)
+            .map(|i| (i % 11) as f32 * 0.3 - 1.0)
+            .collect();
         let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect();
         let pb = PackedB::new(&b, k, n);
-        for rows in 1..=MR {
-            for cols in [16, 9] {
-                let mut x = vec![0.5; rows * n];
-                let mut y = vec![0.5; rows * n];
-                tile(false, rows, &a, k, &pb.panels, k, &mut x, n, cols, true);
-                tile(
-                    has_avx2_fma(),
-                    rows,
-                    &a,
-                    k,
-                    &pb.panels,
-                    k,
-                    &mut y,
-                    n,
-                    cols,
-                    true,
-                );
-                let diff = x
-                    .iter()
-                    .zip(&y)
-                    .map(|(p, q)| (p - q).abs())
-                    .fold(0.0, f32::max);
-                assert!(diff < 1e-4, "rows {rows} cols {cols}: {diff}");
+        let stride = k * NB;
+        let levels: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
+            .into_iter()
+            .filter(|&l| l <= isa())
+            .collect();
+        for level in levels {
+            for rows in 1..=tile_rows(level) {
+                for (panels, cols) in [(1, 16), (1, 9), (2, 32), (2, 17), (2, 30)] {
+                    for accumulate in [false, true] {
+                        let mut want = vec![0.5; rows * n];
+                        let mut got = vec![0.5; rows * n];
+                        for r0 in (0..rows).step_by(MR) {
+                            let tr = MR.min(rows - r0);
+                            tile(
+                                Isa::Portable,
+                                tr,
+                                &a[r0 * k..],
+                                k,
+                                &pb.panels,
+                                stride,
+                                panels,
+                                k,
+                                &mut want[r0 * n..],
+                                n,
+                                cols,
+                                accumulate,
+                            );
+                        }
+                        tile(
+                            level, rows, &a, k, &pb.panels, stride, panels, k, &mut got, n, cols,
+                            accumulate,
+                        );
+                        let diff = want
+                            .iter()
+                            .zip(&got)
+                            .map(|(p, q)| (p - q).abs())
+                            .fold(0.0, f32::max);
+                        assert!(
+                            diff < 1e-4,
+                            "{level:?} rows {rows} panels {panels} cols {cols} accumulate {accumulate}: {diff}"
+                        );
+                        // Columns past `cols` are untouched.
+                        for r in 0..rows {
+                            assert!(got[r * n + cols..r * n + n].iter().all(|&v| v == 0.5));
+                        }
+                    }
+                }
             }
         }
     }

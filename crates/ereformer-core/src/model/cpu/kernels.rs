@@ -3,7 +3,7 @@
 //!
 //! The bodies are plain loops written so that LLVM vectorises them; each public kernel is
 //! compiled three times (baseline x86-64, AVX2+FMA, AVX-512) and picks one by run-time
-//! feature detection, so binaries still run on CPUs without AVX-512.
+//! feature detection ([`super::isa`]), so binaries still run on CPUs without AVX-512.
 
 use rayon::prelude::*;
 
@@ -20,18 +20,12 @@ macro_rules! dispatch {
                 unsafe fn v4($($arg: $ty),*) { inner($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn v3($($arg: $ty),*) { inner($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                    && std::arch::is_x86_feature_detected!("avx512dq")
-                {
-                    // SAFETY: the features were detected above.
-                    return unsafe { v4($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: the features were detected above.
-                    return unsafe { v3($($arg),*) };
+                match $crate::model::cpu::isa::isa() {
+                    // SAFETY: `isa()` never reports a level the CPU lacks.
+                    $crate::model::cpu::isa::Isa::Avx512 => return unsafe { v4($($arg),*) },
+                    // SAFETY: as above.
+                    $crate::model::cpu::isa::Isa::Avx2 => return unsafe { v3($($arg),*) },
+                    $crate::model::cpu::isa::Isa::Portable => {}
                 }
             }
             inner($($arg),*)

@@ -6,16 +6,21 @@
 //!   feature detection) and the linear layers.
 //! * [`kernels`]: layer norm, exact GELU, softmax, φ, sigmoid (vectorised, dispatched at run
 //!   time for AVX-512 / AVX2).
+//! * [`isa`]: the instruction-set level the kernels run at (detected; `EREFORMER_CPU_ISA`
+//!   caps it).
 //! * [`attention`]: window tables and the shifted-window attention kernel.
 //! * [`head`]: the head's convolutions (shifted GEMMs) and bicubic resize (4-tap, separable).
+//! * [`threads`]: the pool the kernels run on (subnormals flushed to zero there).
 //! * [`params`]: the parameters copied out of a loaded burn network.
 //! * [`network`]: [`CpuNetwork`], [`CpuResolution`], [`CpuState`], [`Workspace`].
 
 pub mod attention;
 pub mod gemm;
 pub mod head;
+pub mod isa;
 pub mod kernels;
 pub mod network;
 pub mod params;
+pub mod threads;
 
 pub use network::{CpuNetwork, CpuResolution, CpuState, CpuTrace, Workspace};

@@ -206,8 +206,21 @@ impl CpuNetwork {
     }
 
     /// One step: `input [B, Cin, H, W]` (NCHW, contiguous) → depth `[B, 1, H, W]`; `state` is
-    /// read and replaced by the new states.
+    /// read and replaced by the new states. Runs on the native path's own thread pool
+    /// ([`super::threads`]).
     pub fn forward(
+        &self,
+        input: &[f32],
+        dims: [usize; 4],
+        state: &mut CpuState,
+        res: &CpuResolution,
+        ws: &mut Workspace,
+        trace: Option<&mut CpuTrace>,
+    ) -> Vec<f32> {
+        super::threads::install(|| self.forward_on_pool(input, dims, state, res, ws, trace))
+    }
+
+    fn forward_on_pool(
         &self,
         input: &[f32],
         dims: [usize; 4],
@@ -357,6 +370,10 @@ impl CpuNetwork {
     /// `"head"`).
     #[doc(hidden)]
     pub fn bench_part(&self, part: &str, res: &CpuResolution, ws: &mut Workspace) {
+        super::threads::install(|| self.bench_part_on_pool(part, res, ws))
+    }
+
+    fn bench_part_on_pool(&self, part: &str, res: &CpuResolution, ws: &mut Workspace) {
         let g = res.grids;
         let c = self.p.widths;
         let fill = |v: &mut Vec<f32>, len: usize| {

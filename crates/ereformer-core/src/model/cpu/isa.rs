@@ -1,0 +1,90 @@
+//! Which instruction-set level the native kernels use, detected once at run time.
+//!
+//! Binaries are built for baseline x86-64 and carry AVX2+FMA and AVX-512 versions of the hot
+//! kernels; the highest level the CPU has is picked on first use. `EREFORMER_CPU_ISA`
+//! (`avx512`, `avx2` or `portable`) caps it, so the slower paths can be measured, tested and
+//! used as a workaround on the same machine; a level the CPU lacks is never chosen.
+
+use std::sync::OnceLock;
+
+/// Instruction-set levels of the native kernels, lowest first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Isa {
+    /// Plain Rust, vectorised by the compiler for baseline x86-64 (SSE2) or the target.
+    Portable,
+    /// AVX2 with FMA (x86-64-v3).
+    Avx2,
+    /// AVX-512 F/VL/DQ (x86-64-v4).
+    Avx512,
+}
+
+impl Isa {
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        }
+    }
+
+    fn parse(s: &str) -> Option<Self> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "portable" | "none" | "baseline" => Some(Isa::Portable),
+            "avx2" | "x86-64-v3" => Some(Isa::Avx2),
+            "avx512" | "avx-512" | "x86-64-v4" => Some(Isa::Avx512),
+            _ => None,
+        }
+    }
+}
+
+/// The highest level this CPU supports.
+pub fn detected() -> Isa {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx512vl") && has!("avx512dq") && has!("avx2") && has!("fma") {
+            return Isa::Avx512;
+        }
+        if has!("avx2") && has!("fma") {
+            return Isa::Avx2;
+        }
+    }
+    Isa::Portable
+}
+
+/// The level the kernels use: [`detected`], capped by `EREFORMER_CPU_ISA` when it is set
+/// (an unknown value is ignored with a warning on stderr, once).
+pub fn isa() -> Isa {
+    static ISA: OnceLock<Isa> = OnceLock::new();
+    *ISA.get_or_init(|| {
+        let cpu = detected();
+        match std::env::var("EREFORMER_CPU_ISA") {
+            Ok(v) => match Isa::parse(&v) {
+                Some(cap) => cpu.min(cap),
+                None => {
+                    eprintln!(
+                        "warning: EREFORMER_CPU_ISA={v:?} is not one of avx512, avx2, portable; using {}",
+                        cpu.name()
+                    );
+                    cpu
+                }
+            },
+            Err(_) => cpu,
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn levels_parse_and_order() {
+        assert_eq!(Isa::parse("AVX2"), Some(Isa::Avx2));
+        assert_eq!(Isa::parse(" avx512 "), Some(Isa::Avx512));
+        assert_eq!(Isa::parse("portable"), Some(Isa::Portable));
+        assert_eq!(Isa::parse("sse9"), None);
+        assert!(Isa::Portable < Isa::Avx2 && Isa::Avx2 < Isa::Avx512);
+        assert!(isa() <= detected());
+    }
+}
