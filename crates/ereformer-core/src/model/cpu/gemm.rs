@@ -464,25 +464,117 @@ unsafe fn micro_avx512<const PANELS: usize>(
             }
         };
     }
-    for kk in 0..k {
-        let b0 = _mm512_loadu_ps(bp.add(kk * NB));
-        let b1 = if PANELS == 2 {
-            _mm512_loadu_ps(bq.add(kk * NB))
-        } else {
-            z
-        };
-        step!(a0, c00, c01, kk, b0, b1);
-        step!(a1, c10, c11, kk, b0, b1);
-        step!(a2, c20, c21, kk, b0, b1);
-        step!(a3, c30, c31, kk, b0, b1);
-        step!(a4, c40, c41, kk, b0, b1);
-        step!(a5, c50, c51, kk, b0, b1);
-        step!(a6, c60, c61, kk, b0, b1);
-        step!(a7, c70, c71, kk, b0, b1);
-        step!(a8, c80, c81, kk, b0, b1);
-        step!(a9, c90, c91, kk, b0, b1);
-        step!(a10, ca0, ca1, kk, b0, b1);
-        step!(a11, cb0, cb1, kk, b0, b1);
+    if PANELS == 2 && rows == MR512 && k > 0 {
+        // The full tile (nearly every tile of the network's products): the same loop in
+        // assembly, because LLVM spills row pointers to the stack in this loop (12 rows, two
+        // panels and a counter want more general registers than x86-64 has). Here four row
+        // pointers walk along k and reach the other eight rows through one stride register
+        // (`[p + l]`, `[p + l*2]`).
+        std::arch::asm!(
+            "2:",
+            "vmovups zmm24, zmmword ptr [{bp}]",
+            "vmovups zmm25, zmmword ptr [{bp} + {ps}]",
+            "vbroadcastss zmm26, dword ptr [{p0}]",
+            "vfmadd231ps zmm0, zmm26, zmm24",
+            "vfmadd231ps zmm1, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p0} + {l}]",
+            "vfmadd231ps zmm2, zmm26, zmm24",
+            "vfmadd231ps zmm3, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p0} + {l}*2]",
+            "vfmadd231ps zmm4, zmm26, zmm24",
+            "vfmadd231ps zmm5, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p3}]",
+            "vfmadd231ps zmm6, zmm26, zmm24",
+            "vfmadd231ps zmm7, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p3} + {l}]",
+            "vfmadd231ps zmm8, zmm26, zmm24",
+            "vfmadd231ps zmm9, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p3} + {l}*2]",
+            "vfmadd231ps zmm10, zmm26, zmm24",
+            "vfmadd231ps zmm11, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p6}]",
+            "vfmadd231ps zmm12, zmm26, zmm24",
+            "vfmadd231ps zmm13, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p6} + {l}]",
+            "vfmadd231ps zmm14, zmm26, zmm24",
+            "vfmadd231ps zmm15, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p6} + {l}*2]",
+            "vfmadd231ps zmm16, zmm26, zmm24",
+            "vfmadd231ps zmm17, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p9}]",
+            "vfmadd231ps zmm18, zmm26, zmm24",
+            "vfmadd231ps zmm19, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p9} + {l}]",
+            "vfmadd231ps zmm20, zmm26, zmm24",
+            "vfmadd231ps zmm21, zmm26, zmm25",
+            "vbroadcastss zmm26, dword ptr [{p9} + {l}*2]",
+            "vfmadd231ps zmm22, zmm26, zmm24",
+            "vfmadd231ps zmm23, zmm26, zmm25",
+            "add {p0}, 4",
+            "add {p3}, 4",
+            "add {p6}, 4",
+            "add {p9}, 4",
+            "add {bp}, 64",
+            "dec {n}",
+            "jnz 2b",
+            bp = inout(reg) bp => _,
+            ps = in(reg) panel_stride * 4,
+            l = in(reg) lda * 4,
+            p0 = inout(reg) a0 => _,
+            p3 = inout(reg) a3 => _,
+            p6 = inout(reg) a6 => _,
+            p9 = inout(reg) a9 => _,
+            n = inout(reg) k => _,
+            out("zmm24") _,
+            out("zmm25") _,
+            out("zmm26") _,
+            inout("zmm0") c00,
+            inout("zmm1") c01,
+            inout("zmm2") c10,
+            inout("zmm3") c11,
+            inout("zmm4") c20,
+            inout("zmm5") c21,
+            inout("zmm6") c30,
+            inout("zmm7") c31,
+            inout("zmm8") c40,
+            inout("zmm9") c41,
+            inout("zmm10") c50,
+            inout("zmm11") c51,
+            inout("zmm12") c60,
+            inout("zmm13") c61,
+            inout("zmm14") c70,
+            inout("zmm15") c71,
+            inout("zmm16") c80,
+            inout("zmm17") c81,
+            inout("zmm18") c90,
+            inout("zmm19") c91,
+            inout("zmm20") ca0,
+            inout("zmm21") ca1,
+            inout("zmm22") cb0,
+            inout("zmm23") cb1,
+            options(nostack, readonly),
+        );
+    } else {
+        for kk in 0..k {
+            let b0 = _mm512_loadu_ps(bp.add(kk * NB));
+            let b1 = if PANELS == 2 {
+                _mm512_loadu_ps(bq.add(kk * NB))
+            } else {
+                z
+            };
+            step!(a0, c00, c01, kk, b0, b1);
+            step!(a1, c10, c11, kk, b0, b1);
+            step!(a2, c20, c21, kk, b0, b1);
+            step!(a3, c30, c31, kk, b0, b1);
+            step!(a4, c40, c41, kk, b0, b1);
+            step!(a5, c50, c51, kk, b0, b1);
+            step!(a6, c60, c61, kk, b0, b1);
+            step!(a7, c70, c71, kk, b0, b1);
+            step!(a8, c80, c81, kk, b0, b1);
+            step!(a9, c90, c91, kk, b0, b1);
+            step!(a10, ca0, ca1, kk, b0, b1);
+            step!(a11, cb0, cb1, kk, b0, b1);
+        }
     }
     let acc = [
         (c00, c01),
