@@ -383,6 +383,173 @@ unsafe fn window_heads_d32_avx2(
     }
 }
 
+/// [`window_heads`] for `D = 32` with AVX-512: 4 query rows × up to 64 keys (logits, `KB`
+/// blocks of 16) and 8 rows × 32 channels (P·V) per register tile, fused multiply-adds, masked
+/// loads at the window's edge. Kᵀ is built with scalar copies: the generic kernel's
+/// compilation for AVX-512 turned that transpose into gathers and its products into separate
+/// multiplies and adds, and ran at about 20 GFLOP/s.
+///
+/// # Safety
+/// The CPU must have AVX-512 F/VL/DQ, AVX2 and FMA; the slices as for [`window_heads`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn window_heads_d32_avx512(
+    base: &[f32],
+    o: &mut [f32],
+    m: usize,
+    c: usize,
+    heads: usize,
+    scale: f32,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+) {
+    const D: usize = 32;
+    let rs = 3 * c;
+    assert!(m >= 1 && m <= MP && base.len() >= (m - 1) * rs + 3 * c && o.len() >= (m - 1) * c + c);
+    assert!(bias.len() >= heads * m * m && mask.is_none_or(|mk| mk.len() >= m * m));
+    assert!(c >= heads * D);
+    // Kᵀ, zero beyond m so that the padded key columns are finite (and unused).
+    let mut kt = [[0.0f32; MP]; D];
+    let mut s = [[0.0f32; MP]; MP];
+    let b = base.as_ptr();
+    for h in 0..heads {
+        let (q0, k0, v0) = (h * D, c + h * D, 2 * c + h * D);
+        for j in 0..m {
+            let kr = &base[j * rs + k0..j * rs + k0 + D];
+            for (dd, &v) in kr.iter().enumerate() {
+                kt[dd][j] = v;
+            }
+        }
+        let bh = &bias[h * m * m..(h + 1) * m * m];
+        let logits = LogitsArgs {
+            b,
+            rs,
+            q0,
+            m,
+            scale,
+            bh,
+            mask,
+        };
+        match m.div_ceil(16) {
+            1 => logits_softmax_avx512::<1>(&logits, &kt, &mut s),
+            2 => logits_softmax_avx512::<2>(&logits, &kt, &mut s),
+            3 => logits_softmax_avx512::<3>(&logits, &kt, &mut s),
+            _ => logits_softmax_avx512::<4>(&logits, &kt, &mut s),
+        }
+        probs_times_v_avx512(b, rs, v0, m, &s, o.as_mut_ptr().add(h * D), c);
+    }
+}
+
+/// What the logits pass of one head reads.
+#[cfg(target_arch = "x86_64")]
+struct LogitsArgs<'a> {
+    /// The window's `[q | k | v]` rows, `rs` apart; this head's queries start at column `q0`.
+    b: *const f32,
+    rs: usize,
+    q0: usize,
+    m: usize,
+    scale: f32,
+    /// `[m, m]` relative-position bias of this head, and the window's shift mask.
+    bh: &'a [f32],
+    mask: Option<&'a [f32]>,
+}
+
+/// Rows of `s` ← softmax(scale · Q·Kᵀ + bias (+ mask)) over `16·KB ≥ m` key columns.
+///
+/// # Safety
+/// AVX-512 as for [`window_heads_d32_avx512`]; `args.b` holds `m` rows of `rs` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+unsafe fn logits_softmax_avx512<const KB: usize>(
+    args: &LogitsArgs,
+    kt: &[[f32; MP]; 32],
+    s: &mut [[f32; MP]; MP],
+) {
+    use std::arch::x86_64::*;
+    let LogitsArgs {
+        b,
+        rs,
+        q0,
+        m,
+        scale,
+        bh,
+        mask,
+    } = *args;
+    let vscale = _mm512_set1_ps(scale);
+    let mut i = 0;
+    while i < m {
+        let qp = [0, 1, 2, 3].map(|r| b.add((i + r).min(m - 1) * rs + q0));
+        let mut acc = [[_mm512_setzero_ps(); KB]; 4];
+        for (dd, krow) in kt.iter().enumerate() {
+            let kp = krow.as_ptr();
+            let kv: [__m512; KB] = std::array::from_fn(|q| _mm512_loadu_ps(kp.add(16 * q)));
+            for r in 0..4 {
+                let x = _mm512_set1_ps(*qp[r].add(dd));
+                for q in 0..KB {
+                    acc[r][q] = _mm512_fmadd_ps(x, kv[q], acc[r][q]);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate().take(m - i) {
+            let row = i + r;
+            let sp = s[row].as_mut_ptr();
+            for (q, &a) in acc.iter().enumerate() {
+                let lanes = (m - (16 * q).min(m)).min(16);
+                let lane_mask = ((1u32 << lanes) - 1) as __mmask16;
+                let at = row * m + 16 * q;
+                let mut v = _mm512_mul_ps(a, vscale);
+                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(lane_mask, bh.as_ptr().add(at)));
+                if let Some(mk) = mask {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(lane_mask, mk.as_ptr().add(at)));
+                }
+                _mm512_storeu_ps(sp.add(16 * q), v);
+            }
+            softmax_in_place(&mut s[row][..m]);
+        }
+        i += 4;
+    }
+}
+
+/// `o[i, 0..32] = Σ_j s[i][j] · v_j` for the `m` rows of one head (`o` rows `c` apart).
+///
+/// # Safety
+/// AVX-512 as for [`window_heads_d32_avx512`]; `b` holds `m` rows of `rs` values with this
+/// head's values at column `v0`, `o` `m` rows of 32 values `c` apart.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+unsafe fn probs_times_v_avx512(
+    b: *const f32,
+    rs: usize,
+    v0: usize,
+    m: usize,
+    s: &[[f32; MP]; MP],
+    o: *mut f32,
+    c: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut i = 0;
+    while i < m {
+        let sr = [0, 1, 2, 3, 4, 5, 6, 7].map(|r| s[(i + r).min(m - 1)].as_ptr());
+        let mut acc = [[_mm512_setzero_ps(); 2]; 8];
+        for j in 0..m {
+            let vp = b.add(j * rs + v0);
+            let (x0, x1) = (_mm512_loadu_ps(vp), _mm512_loadu_ps(vp.add(16)));
+            for r in 0..8 {
+                let p = _mm512_set1_ps(*sr[r].add(j));
+                acc[r][0] = _mm512_fmadd_ps(p, x0, acc[r][0]);
+                acc[r][1] = _mm512_fmadd_ps(p, x1, acc[r][1]);
+            }
+        }
+        for (r, a) in acc.iter().enumerate().take(m - i) {
+            let op = o.add((i + r) * c);
+            _mm512_storeu_ps(op, a[0]);
+            _mm512_storeu_ps(op.add(16), a[1]);
+        }
+        i += 8;
+    }
+}
+
 /// Softmax attention of all heads of one window with `d = 32`: the AVX2 + FMA kernel where the
 /// CPU has it, else the portable one.
 #[allow(clippy::too_many_arguments)]
@@ -396,12 +563,17 @@ fn window_heads_d32(
     bias: &[f32],
     mask: Option<&[f32]>,
 ) {
-    // With AVX-512 the portable kernel's 4 × 64 and 8 × 32 tiles are 16 of its 32 registers,
-    // so its AVX-512 compilation (picked by `dispatch!`) is the fast one there.
     #[cfg(target_arch = "x86_64")]
-    if super::isa::isa() == super::isa::Isa::Avx2 {
+    match super::isa::isa() {
+        // SAFETY: `isa()` reported AVX-512; the kernel checks its slice bounds.
+        super::isa::Isa::Avx512 => {
+            return unsafe { window_heads_d32_avx512(base, o, m, c, heads, scale, bias, mask) }
+        }
         // SAFETY: `isa()` reported AVX2 and FMA; the kernel checks its slice bounds.
-        return unsafe { window_heads_d32_avx2(base, o, m, c, heads, scale, bias, mask) };
+        super::isa::Isa::Avx2 => {
+            return unsafe { window_heads_d32_avx2(base, o, m, c, heads, scale, bias, mask) }
+        }
+        super::isa::Isa::Portable => {}
     }
     window_heads_d32_portable(base, o, m, c, heads, scale, bias, mask)
 }
@@ -506,7 +678,7 @@ mod tests {
 
     #[test]
     fn every_d32_kernel_matches_the_generic_one() {
-        let (m, c, heads) = (49, 96, 3);
+        let (m, c, heads) = (64, 96, 3);
         let qkv: Vec<f32> = (0..m * 3 * c)
             .map(|i| (((i * 7919) % 1000) as f32 * 1e-3 - 0.5) * 2.0)
             .collect();
@@ -517,13 +689,13 @@ mod tests {
             .map(|i| if (i / 7) % 5 == 0 { -100.0 } else { 0.0 })
             .collect();
         for mk in [None, Some(&mask[..])] {
-            for mm in [49, 16, 1, 33] {
+            for mm in [49, 16, 1, 33, 64, 17, 32] {
                 let bias = &bias[..heads * mm * mm];
                 let mk = mk.map(|k| &k[..mm * mm]);
                 // The generic kernel as compiled for baseline x86-64 is the reference.
                 let mut want = vec![0.0; m * c];
                 window_heads::<32>(&qkv, &mut want, mm, c, heads, 0.17, bias, mk);
-                let mut got = vec![vec![0.0; m * c]; 3];
+                let mut got = vec![vec![0.0; m * c]; 4];
                 // Its run-time dispatched compilation (AVX-512 where the CPU has it) …
                 window_heads_d32_portable(&qkv, &mut got[0], mm, c, heads, 0.17, bias, mk);
                 // … the kernel the network picks …
@@ -540,6 +712,18 @@ mod tests {
                 }
                 #[cfg(not(target_arch = "x86_64"))]
                 got[2].clone_from(&want);
+                // … and the AVX-512 kernel.
+                #[cfg(target_arch = "x86_64")]
+                if crate::model::cpu::isa::detected() >= crate::model::cpu::isa::Isa::Avx512 {
+                    // SAFETY: AVX-512 was detected.
+                    unsafe {
+                        window_heads_d32_avx512(&qkv, &mut got[3], mm, c, heads, 0.17, bias, mk)
+                    };
+                } else {
+                    got[3].clone_from(&want);
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                got[3].clone_from(&want);
                 for (which, g) in got.iter().enumerate() {
                     let diff = want
                         .iter()
