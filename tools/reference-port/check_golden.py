@@ -6,7 +6,9 @@ state carried from step to step (reset before step 0), and compares every tensor
 holds. Tolerance (shared/golden/README.md): max|port - golden| <= 5e-5 * max(1, max|golden|), and
 <= 1e-5 for `depth`. Exits 1 if any tensor is outside, or missing.
 
-  python check_golden.py [--golden-dir /work/shared/golden] [--threads 1] [--dtype float32|float64]
+  python check_golden.py [--golden-dir ../shared/golden] [--threads 1] [--dtype float32|float64]
+
+--golden-dir defaults to shared/golden beside the repository (../shared from its root).
 """
 
 import argparse
@@ -84,9 +86,15 @@ def run_file(path, ckpt, dtype, verbose):
     return rows, bad_idx
 
 
+# shared/ lies beside the repository root (tools/reference-port/ → ../../../shared).
+DEFAULT_GOLDEN = os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), os.pardir, os.pardir, os.pardir, "shared", "golden"
+)
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--golden-dir", default="/work/shared/golden")
+    ap.add_argument("--golden-dir", default=DEFAULT_GOLDEN)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--quiet", action="store_true", help="print only failures and the summary")
