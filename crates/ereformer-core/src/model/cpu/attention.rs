@@ -258,6 +258,24 @@ super::kernels::dispatch! {
     }
 }
 
+/// The bounds the raw-pointer d = 32 kernels rely on: one window of `m ≤ MP` rows of `[q|k|v]`
+/// (`3c` wide) in `base`, `m` output rows of `c` in `o`, `heads` heads of 32 channels, the
+/// heads' `[m, m]` biases and the window's mask.
+fn check_d32_window(
+    base: &[f32],
+    o: &[f32],
+    m: usize,
+    c: usize,
+    heads: usize,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+) {
+    let rs = 3 * c;
+    assert!(m >= 1 && m <= MP && base.len() >= (m - 1) * rs + 3 * c && o.len() >= (m - 1) * c + c);
+    assert!(bias.len() >= heads * m * m && mask.is_none_or(|mk| mk.len() >= m * m));
+    assert!(c >= heads * 32);
+}
+
 /// [`window_heads`] for `D = 32` with AVX2 + FMA: 2 query rows × 32 keys (logits) and 2 rows ×
 /// 32 channels (P·V) per register tile, eight accumulators each, fused multiply-adds. The
 /// portable version's 4 × 64 and 8 × 32 tiles do not fit AVX2's 16 registers and spill.
@@ -280,8 +298,7 @@ unsafe fn window_heads_d32_avx2(
     use std::arch::x86_64::*;
     const D: usize = 32;
     let rs = 3 * c;
-    assert!(m <= MP && base.len() >= (m - 1) * rs + 3 * c && o.len() >= (m - 1) * c + c);
-    assert!(bias.len() >= heads * m * m && mask.is_none_or(|mk| mk.len() >= m * m));
+    check_d32_window(base, o, m, c, heads, bias, mask);
     // Kᵀ, zero beyond m so that the padded key columns are finite (and unused).
     let mut kt = [[0.0f32; MP]; D];
     let mut s = [[0.0f32; MP]; MP];
@@ -406,9 +423,7 @@ unsafe fn window_heads_d32_avx512(
 ) {
     const D: usize = 32;
     let rs = 3 * c;
-    assert!(m >= 1 && m <= MP && base.len() >= (m - 1) * rs + 3 * c && o.len() >= (m - 1) * c + c);
-    assert!(bias.len() >= heads * m * m && mask.is_none_or(|mk| mk.len() >= m * m));
-    assert!(c >= heads * D);
+    check_d32_window(base, o, m, c, heads, bias, mask);
     // Kᵀ, zero beyond m so that the padded key columns are finite (and unused).
     let mut kt = [[0.0f32; MP]; D];
     let mut s = [[0.0f32; MP]; MP];
