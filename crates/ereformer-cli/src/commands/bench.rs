@@ -49,7 +49,7 @@ pub struct BenchArgs {
     #[arg(long, value_enum, default_value_t = PathArg::Auto)]
     pub path: PathArg,
     /// GEMM library of the native path's products other than linear layers (the linear
-    /// layers always run the pre-packed kernel).
+    /// layers always run the pre-packed kernel, or the AMX tile kernel at level `amx`).
     #[arg(long, value_enum, default_value_t = GemmArg::Matrixmultiply)]
     pub gemm: GemmArg,
 }
@@ -77,9 +77,9 @@ pub struct BenchReport {
     /// `burn` or `native`.
     pub path: String,
     /// GEMM library of the native path's products other than linear layers (the linear
-    /// layers always run the pre-packed kernel).
+    /// layers always run the pre-packed kernel, or the AMX tile kernel at level `amx`).
     pub gemm: String,
-    /// Native path: the instruction-set level its kernels run at (`avx512`, `avx2`,
+    /// Native path: the instruction-set level its kernels run at (`amx`, `avx512`, `avx2`,
     /// `portable`; detected, capped by `EREFORMER_CPU_ISA`).
     pub cpu_isa: Option<String>,
     pub steps: usize,
@@ -217,6 +217,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let flop =
         count(&config, args.height, args.width, GrvitForm::Associative).total() * args.batch as f64;
     let gflops = flop / 1e9 / (median_ms / 1e3);
+    // The steps' peak, before the reference GEMM's 2048² buffers are allocated.
+    let peak_rss = peak_rss_mb();
     // On the native path the reference figure is the faster of its two GEMMs.
     let (sgemm, sgemm_parts) = if args.no_sgemm {
         (None, None)
@@ -246,7 +248,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         sgemm_packed_gflops: sgemm_parts.map(|p| p.0),
         sgemm_library_gflops: sgemm_parts.map(|p| p.1),
         sgemm_ratio: sgemm.map(|s| gflops / s),
-        peak_rss_mb: peak_rss_mb(),
+        peak_rss_mb: peak_rss,
         weights_mb,
         stages_ms: stages,
     };

@@ -178,13 +178,7 @@ impl Engine {
     }
 
     fn burn_model(&self) -> Result<&Ereformer, EngineError> {
-        self.model.as_ref().ok_or_else(|| {
-            EngineError::State(
-                "the burn network was released when the native path took over its weights; \
-                 choose the backend path before the first step"
-                    .into(),
-            )
-        })
+        self.model.as_ref().ok_or_else(released)
     }
 
     /// Steps run since the last reset.
@@ -391,9 +385,8 @@ impl Engine {
         }
         if self.uses_native_path() {
             if self.native.is_none() {
-                let runtime = NativeRuntime::new(self.burn_model()?);
-                self.native = Some(Box::new(runtime));
-                self.model = None;
+                let model = self.model.take().ok_or_else(released)?;
+                self.native = Some(Box::new(NativeRuntime::new(model)));
             }
             let native = self
                 .native
@@ -517,10 +510,19 @@ impl Engine {
     }
 }
 
+/// Asking for the burn network after the native path took it over.
+fn released() -> EngineError {
+    EngineError::State(
+        "the burn network was released when the native path took over its weights; \
+         choose the backend path before the first step"
+            .into(),
+    )
+}
+
 impl NativeRuntime {
-    fn new(model: &Ereformer) -> Self {
+    fn new(model: Ereformer) -> Self {
         Self {
-            net: CpuNetwork::new(model),
+            net: CpuNetwork::from_model(model),
             resolution: None,
             workspace: Workspace::default(),
         }

@@ -581,7 +581,7 @@ fn window_heads_d32(
     #[cfg(target_arch = "x86_64")]
     match super::isa::isa() {
         // SAFETY: `isa()` reported AVX-512; the kernel checks its slice bounds.
-        super::isa::Isa::Avx512 => {
+        super::isa::Isa::Avx512 | super::isa::Isa::Amx => {
             return unsafe { window_heads_d32_avx512(base, o, m, c, heads, scale, bias, mask) }
         }
         // SAFETY: `isa()` reported AVX2 and FMA; the kernel checks its slice bounds.

@@ -248,16 +248,32 @@ const MC: usize = 48;
 /// (`[n/16][k][16]`, the last panel zero-padded), for [`packed_gemm`]: the micro-kernel then
 /// reads B contiguously and the activations in place (broadcast from their rows), so a product
 /// packs nothing per call (matrixmultiply packs A and B on every call, which on the network's
-/// short inner dimensions cost about a third of its kernel time).
+/// short inner dimensions cost about a third of its kernel time). [`PackedB::for_tiles`]
+/// packs for the AMX tile unit instead where the CPU has one ([`super::amx::TilePanels`]).
 #[derive(Debug, Clone)]
 pub struct PackedB {
-    panels: Vec<f32>,
+    store: Store,
     k: usize,
     n: usize,
 }
 
+/// Output columns from which a product runs faster on the tile unit: the activations are
+/// split once per product, a cost that the columns share. Measured on the network's shapes
+/// (2-core Xeon): 96 columns 0.84–1.02× the AVX-512 kernel's speed, 192 columns 1.11–1.44×,
+/// 288 and more 1.14–1.60×.
+pub const TILES_MIN_COLS: usize = 128;
+
+#[derive(Debug, Clone)]
+enum Store {
+    /// f32 panels for the vector kernels.
+    Panels(Vec<f32>),
+    /// bf16 parts for the tile unit.
+    Tiles(super::amx::TilePanels),
+}
+
 impl PackedB {
-    /// Packs a row-major `[k, n]` matrix.
+    /// Packs a row-major `[k, n]` matrix for the vector kernels (any row range of it can be
+    /// multiplied).
     pub fn new(w: &[f32], k: usize, n: usize) -> Self {
         assert!(
             w.len() >= k * n,
@@ -274,7 +290,27 @@ impl PackedB {
                     .copy_from_slice(&w[kk * n + p * NB..kk * n + p * NB + cols]);
             }
         }
-        Self { panels, k, n }
+        Self {
+            store: Store::Panels(panels),
+            k,
+            n,
+        }
+    }
+
+    /// Packs for the tile unit when [`isa`] is [`Isa::Amx`] and the product is wide enough
+    /// to repay splitting its activations into bf16 parts ([`TILES_MIN_COLS`]), else as
+    /// [`PackedB::new`]. The products will use its rows in whole segments of `segment` rows
+    /// (which divides `k`).
+    pub fn for_tiles(w: &[f32], k: usize, n: usize, segment: usize) -> Self {
+        if isa() == Isa::Amx && n >= TILES_MIN_COLS && segment > 0 && k % segment == 0 {
+            Self {
+                store: Store::Tiles(super::amx::TilePanels::new(w, k, n, segment)),
+                k,
+                n,
+            }
+        } else {
+            Self::new(w, k, n)
+        }
     }
 
     pub fn k(&self) -> usize {
@@ -285,18 +321,36 @@ impl PackedB {
         self.n
     }
 
+    /// Whether the products run on the tile unit.
+    pub fn on_tiles(&self) -> bool {
+        matches!(self.store, Store::Tiles(_))
+    }
+
     /// The values of the original `[k, n]` matrix (for export and tests).
     pub fn unpack(&self) -> Vec<f32> {
+        let panels = match &self.store {
+            Store::Panels(panels) => panels,
+            Store::Tiles(tiles) => return tiles.unpack(),
+        };
         let mut w = vec![0.0; self.k * self.n];
         for p in 0..self.n.div_ceil(NB) {
             let cols = NB.min(self.n - p * NB);
             for kk in 0..self.k {
                 let src = (p * self.k + kk) * NB;
                 w[kk * self.n + p * NB..kk * self.n + p * NB + cols]
-                    .copy_from_slice(&self.panels[src..src + cols]);
+                    .copy_from_slice(&panels[src..src + cols]);
             }
         }
         w
+    }
+
+    /// The f32 panels (tests of the vector kernels build these with [`PackedB::new`]).
+    #[cfg(test)]
+    fn panels(&self) -> &[f32] {
+        match &self.store {
+            Store::Panels(panels) => panels,
+            Store::Tiles(_) => panic!("packed for the tile unit"),
+        }
     }
 }
 
@@ -743,7 +797,14 @@ pub fn packed_gemm_rows(
         }
         return;
     }
-    let level = isa();
+    let panels_f32 = match &pb.store {
+        Store::Tiles(tiles) => {
+            return super::amx::gemm_rows(a, lda, m, tiles, from, len, c, ldc, accumulate, threads)
+        }
+        Store::Panels(panels) => panels,
+    };
+    // The vector kernels' level (AMX ranks above AVX-512 but has no f32 kernels of its own).
+    let level = isa().min(Isa::Avx512);
     // AVX-512 tiles span two panels; a task's panel group then holds whole pairs.
     let pair = if level == Isa::Avx512 { 2 } else { 1 };
     let mr = tile_rows(level);
@@ -770,7 +831,7 @@ pub fn packed_gemm_rows(
             let span = pair.min(end - p);
             let cols = (span * NB).min(n - p * NB);
             let start = (p * pb.k + from) * NB;
-            let bp = &pb.panels[start..start + (span - 1) * panel_stride + k * NB];
+            let bp = &panels_f32[start..start + (span - 1) * panel_stride + k * NB];
             let mut r = 0;
             while r < rows {
                 let tr = mr.min(rows - r);
@@ -833,8 +894,20 @@ pub struct Linear {
 impl Linear {
     /// `weight`: row-major `[d_in, d_out]`.
     pub fn new(weight: Vec<f32>, bias: Option<Vec<f32>>, d_in: usize, d_out: usize) -> Self {
+        Self::with_segments(weight, bias, d_in, d_out, d_in)
+    }
+
+    /// A layer whose input features are used in segments of `segment` (which divides
+    /// `d_in`) by [`Linear::forward_cols`]: the GRViT gate takes `[x ; s]` as two products.
+    pub fn with_segments(
+        weight: Vec<f32>,
+        bias: Option<Vec<f32>>,
+        d_in: usize,
+        d_out: usize,
+        segment: usize,
+    ) -> Self {
         Self {
-            weight: PackedB::new(&weight, d_in, d_out),
+            weight: PackedB::for_tiles(&weight, d_in, d_out, segment),
             bias,
             d_in,
             d_out,
@@ -897,13 +970,13 @@ impl Linear {
 
 /// A raw pointer that may cross threads (disjoint writes only).
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
+pub(super) struct SendPtr(pub(super) *mut f32);
 // SAFETY: used only for writes to disjoint parts of one buffer, joined before it is read.
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
 impl SendPtr {
-    fn get(self) -> *mut f32 {
+    pub(super) fn get(self) -> *mut f32 {
         self.0
     }
 }
@@ -980,6 +1053,39 @@ mod tests {
     }
 
     #[test]
+    fn linear_layers_pick_the_tile_unit_where_it_pays_and_agree_with_f32() {
+        // Wide layers go to the tile unit at level `amx` (narrow ones and other levels keep
+        // f32 panels); either way a product in two segments (the GRViT gate's [x ; s])
+        // equals matrixmultiply's.
+        let (m, d, n) = (70, 64, 160);
+        let a: Vec<f32> = (0..m * 2 * d).map(|i| ((i * 13) % 29) as f32 * 0.07 - 1.0).collect();
+        let w: Vec<f32> = (0..2 * d * n).map(|i| ((i * 5) % 31) as f32 * 0.03 - 0.45).collect();
+        let gate = Linear::with_segments(w.clone(), None, 2 * d, n, d);
+        assert_eq!(gate.weight.on_tiles(), isa() == Isa::Amx);
+        assert!(!Linear::new(w[..2 * d * 96].to_vec(), None, 2 * d, 96).weight.on_tiles());
+        assert_eq!(gate.weight.unpack(), w);
+        let mut want = vec![0.0; m * n];
+        gemm_with(
+            GemmBackend::MatrixMultiply,
+            Mat::rm(&a, m, 2 * d, 2 * d),
+            Mat::rm(&w, 2 * d, n, n),
+            &mut want,
+            n,
+            false,
+            false,
+        );
+        let mut got = vec![0.0; m * n];
+        gate.forward_cols(&a, m, 2 * d, &mut got, n, false, 0, d);
+        gate.forward_cols(&a[d..], m, 2 * d, &mut got, n, true, d, d);
+        let diff = want
+            .iter()
+            .zip(&got)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        assert!(diff < 1e-4, "two segments against one product: {diff}");
+    }
+
+    #[test]
     fn every_level_computes_the_same_tiles() {
         // All rows counts of both tile heights, one and two panels, full and ragged columns,
         // overwrite and accumulate, at every level this CPU has, against the portable tile.
@@ -1008,7 +1114,7 @@ mod tests {
                                 tr,
                                 &a[r0 * k..],
                                 k,
-                                &pb.panels,
+                                pb.panels(),
                                 stride,
                                 panels,
                                 k,
@@ -1019,7 +1125,7 @@ mod tests {
                             );
                         }
                         tile(
-                            level, rows, &a, k, &pb.panels, stride, panels, k, &mut got, n, cols,
+                            level, rows, &a, k, pb.panels(), stride, panels, k, &mut got, n, cols,
                             accumulate,
                         );
                         let diff = want

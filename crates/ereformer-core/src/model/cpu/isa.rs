@@ -1,9 +1,10 @@
 //! Which instruction-set level the native kernels use, detected once at run time.
 //!
 //! Binaries are built for baseline x86-64 and carry AVX2+FMA and AVX-512 versions of the hot
-//! kernels; the highest level the CPU has is picked on first use. `EREFORMER_CPU_ISA`
-//! (`avx512`, `avx2` or `portable`) caps it, so the slower paths can be measured, tested and
-//! used as a workaround on the same machine; a level the CPU lacks is never chosen.
+//! kernels, and AMX tile kernels for the linear layers' products; the highest level the CPU
+//! has is picked on first use. `EREFORMER_CPU_ISA` (`amx`, `avx512`, `avx2` or `portable`)
+//! caps it, so the slower paths can be measured, tested and used as a workaround on the same
+//! machine; a level the CPU lacks is never chosen.
 
 use std::sync::OnceLock;
 
@@ -16,6 +17,9 @@ pub enum Isa {
     Avx2,
     /// AVX-512 F/VL/DQ (x86-64-v4).
     Avx512,
+    /// AVX-512 for the vector kernels, and the AMX-BF16 tile unit for the linear layers'
+    /// products ([`super::amx`]; the OS must grant the tile state).
+    Amx,
 }
 
 impl Isa {
@@ -24,6 +28,7 @@ impl Isa {
             Isa::Portable => "portable",
             Isa::Avx2 => "avx2",
             Isa::Avx512 => "avx512",
+            Isa::Amx => "amx",
         }
     }
 
@@ -32,6 +37,7 @@ impl Isa {
             "portable" | "none" | "baseline" => Some(Isa::Portable),
             "avx2" | "x86-64-v3" => Some(Isa::Avx2),
             "avx512" | "avx-512" | "x86-64-v4" => Some(Isa::Avx512),
+            "amx" => Some(Isa::Amx),
             _ => None,
         }
     }
@@ -43,7 +49,11 @@ pub fn detected() -> Isa {
     {
         use std::arch::is_x86_feature_detected as has;
         if has!("avx512f") && has!("avx512vl") && has!("avx512dq") && has!("avx2") && has!("fma") {
-            return Isa::Avx512;
+            return if super::amx::available() {
+                Isa::Amx
+            } else {
+                Isa::Avx512
+            };
         }
         if has!("avx2") && has!("fma") {
             return Isa::Avx2;
@@ -63,7 +73,7 @@ pub fn isa() -> Isa {
                 Some(cap) => cpu.min(cap),
                 None => {
                     eprintln!(
-                        "warning: EREFORMER_CPU_ISA={v:?} is not one of avx512, avx2, portable; using {}",
+                        "warning: EREFORMER_CPU_ISA={v:?} is not one of amx, avx512, avx2, portable; using {}",
                         cpu.name()
                     );
                     cpu
@@ -83,8 +93,9 @@ mod tests {
         assert_eq!(Isa::parse("AVX2"), Some(Isa::Avx2));
         assert_eq!(Isa::parse(" avx512 "), Some(Isa::Avx512));
         assert_eq!(Isa::parse("portable"), Some(Isa::Portable));
+        assert_eq!(Isa::parse("AMX"), Some(Isa::Amx));
         assert_eq!(Isa::parse("sse9"), None);
-        assert!(Isa::Portable < Isa::Avx2 && Isa::Avx2 < Isa::Avx512);
+        assert!(Isa::Portable < Isa::Avx2 && Isa::Avx2 < Isa::Avx512 && Isa::Avx512 < Isa::Amx);
         assert!(isa() <= detected());
     }
 }

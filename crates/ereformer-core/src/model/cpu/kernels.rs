@@ -22,7 +22,9 @@ macro_rules! dispatch {
                 unsafe fn v3($($arg: $ty),*) { inner($($arg),*) }
                 match $crate::model::cpu::isa::isa() {
                     // SAFETY: `isa()` never reports a level the CPU lacks.
-                    $crate::model::cpu::isa::Isa::Avx512 => return unsafe { v4($($arg),*) },
+                    $crate::model::cpu::isa::Isa::Avx512 | $crate::model::cpu::isa::Isa::Amx => {
+                        return unsafe { v4($($arg),*) }
+                    }
                     // SAFETY: as above.
                     $crate::model::cpu::isa::Isa::Avx2 => return unsafe { v3($($arg),*) },
                     $crate::model::cpu::isa::Isa::Portable => {}

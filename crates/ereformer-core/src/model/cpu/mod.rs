@@ -4,6 +4,8 @@
 //!
 //! * [`gemm`]: the matrix multiplies (`matrixmultiply` or `gemm`, both with run-time CPU
 //!   feature detection) and the linear layers.
+//! * [`amx`]: the linear layers' products on Intel's AMX tile unit, at f32 accuracy (each
+//!   f32 split into three bf16).
 //! * [`kernels`]: layer norm, exact GELU, softmax, φ, sigmoid (vectorised, dispatched at run
 //!   time for AVX-512 / AVX2).
 //! * [`isa`]: the instruction-set level the kernels run at (detected; `EREFORMER_CPU_ISA`
@@ -14,6 +16,7 @@
 //! * [`params`]: the parameters copied out of a loaded burn network.
 //! * [`network`]: [`CpuNetwork`], [`CpuResolution`], [`CpuState`], [`Workspace`].
 
+pub mod amx;
 pub mod attention;
 pub mod gemm;
 pub mod head;

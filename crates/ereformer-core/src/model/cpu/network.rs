@@ -163,8 +163,15 @@ pub struct CpuNetwork {
 }
 
 impl CpuNetwork {
-    /// Copies (and re-lays out) every parameter of `model`.
+    /// Copies (and re-lays out) every parameter of `model`; the caller keeps it.
     pub fn new(model: &Ereformer) -> Self {
+        // A clone shares the tensors' storage: nothing is copied twice.
+        Self::from_model(model.clone())
+    }
+
+    /// Takes over `model`'s parameters, releasing each burn module once it is converted (the
+    /// peak memory is then the native weights plus one module, not both networks).
+    pub fn from_model(model: Ereformer) -> Self {
         Self {
             p: Params::from_model(model),
         }

@@ -35,8 +35,19 @@ pub fn layer_norm(ln: &LayerNorm, eps: f32) -> LnParams {
 }
 
 pub fn linear(l: &BurnLinear) -> Linear {
+    linear_in_parts(l, 1)
+}
+
+/// A linear layer applied to its input as `parts` equal products (the GRViT gate's `[x ; s]`).
+pub fn linear_in_parts(l: &BurnLinear, parts: usize) -> Linear {
     let [d_in, d_out] = l.weight.val().dims();
-    Linear::new(param(&l.weight), l.bias.as_ref().map(param), d_in, d_out)
+    Linear::with_segments(
+        param(&l.weight),
+        l.bias.as_ref().map(param),
+        d_in,
+        d_out,
+        d_in / parts,
+    )
 }
 
 /// A 3×3 (or k×k) convolution as one `[cin, cout]` matrix per tap, taps row-major.
@@ -207,8 +218,21 @@ fn casc(b: &crate::model::casc::CrossSwinBlock) -> Block {
 }
 
 impl Params {
-    pub fn from_model(model: &Ereformer) -> Self {
-        let enc = &model.swin_transformer;
+    /// Converts `model`, dropping each of its modules as soon as it has been copied out, so
+    /// the burn weights and the native ones (which on the tile unit take 1.5× the space) are
+    /// never all in memory at once: the peak is the native weights plus one module.
+    pub fn from_model(model: Ereformer) -> Self {
+        let Ereformer {
+            swin_transformer: enc,
+            pos_embeds,
+            grvits,
+            resblocks,
+            decoder1,
+            decoders,
+            head,
+            window,
+            ..
+        } = model;
         let pe = &enc.patch_embed.projection;
         let [c0, cin, kh, kw] = pe.weight.val().dims();
         assert_eq!((kh, kw), (4, 4), "4×4 patch embedding");
@@ -222,32 +246,28 @@ impl Params {
             }
         }
         let embed = Linear::new(wt, pe.bias.as_ref().map(param), k, c0);
-        let stages: Vec<Vec<Block>> = enc
-            .stages
-            .iter()
-            .map(|s| s.blocks.iter().map(swin).collect())
-            .collect();
-        let merges = enc
-            .stages
-            .iter()
-            .filter_map(|s| s.downsample.as_ref())
-            .map(|m| Merge {
-                norm: layer_norm(&m.norm, EPS),
-                reduction: linear(&m.reduction),
-            })
-            .collect();
+        let embed_norm = layer_norm(&enc.patch_embed.norm, EPS);
+        let norms = enc.norms.iter().map(|n| layer_norm(n, EPS)).collect();
+        let (mut stages, mut merges) = (Vec::new(), Vec::new());
+        for stage in enc.stages {
+            stages.push(stage.blocks.into_iter().map(|b| swin(&b)).collect());
+            if let Some(m) = stage.downsample {
+                merges.push(Merge {
+                    norm: layer_norm(&m.norm, EPS),
+                    reduction: linear(&m.reduction),
+                });
+            }
+        }
         let widths = [c0, 2 * c0, 4 * c0, 8 * c0];
-        let pos_embeds = model
-            .pos_embeds
-            .iter()
+        let pos_embeds = pos_embeds
+            .into_iter()
             .map(|p| {
                 let [_, n, _] = p.val().dims();
-                (param(p), (n as f64).sqrt().round() as usize)
+                (param(&p), (n as f64).sqrt().round() as usize)
             })
             .collect();
-        let grvits = model
-            .grvits
-            .iter()
+        let grvits = grvits
+            .into_iter()
             .map(|g| {
                 let qkv_input = linear(&g.qkv_input);
                 GrvitParams {
@@ -259,46 +279,47 @@ impl Params {
                     qkv_state: linear(&g.qkv_state),
                     proj: linear(&g.proj),
                     norm3: layer_norm(&g.norm3, EPS),
-                    gate: linear(&g.update_gate),
+                    gate: linear_in_parts(&g.update_gate, 2),
                     mlp: ffn(&g.mlp),
                 }
             })
             .collect();
-        let decoders = model
-            .decoders
-            .iter()
+        let resblocks = resblocks.into_iter().map(|b| swin(&b)).collect();
+        let decoder1 = decoder1.into_iter().map(|b| swin(&b)).collect();
+        let decoders = decoders
+            .into_iter()
             .map(|d| DecoderParams {
                 split: Split {
                     increase: linear(&d.split.increase),
                     norm: layer_norm(&d.split.norm, EPS),
                 },
-                queries: d.queries.iter().map(casc).collect(),
-                blocks: d.blocks.iter().map(swin).collect(),
+                queries: d.queries.into_iter().map(|b| casc(&b)).collect(),
+                blocks: d.blocks.into_iter().map(|b| swin(&b)).collect(),
             })
             .collect();
-        let conv2 = conv_taps(&model.head.conv2);
+        let conv2 = conv_taps(&head.conv2);
         assert_eq!(
             (conv2.k, conv2.cout),
             (1, 1),
             "1×1 convolution to one channel"
         );
         Self {
-            window: model.window,
+            window,
             in_chans: cin,
             widths,
             embed,
-            embed_norm: layer_norm(&enc.patch_embed.norm, EPS),
+            embed_norm,
             stages,
             merges,
-            norms: enc.norms.iter().map(|n| layer_norm(n, EPS)).collect(),
+            norms,
             pos_embeds,
             grvits,
-            resblocks: model.resblocks.iter().map(swin).collect(),
-            decoder1: model.decoder1.iter().map(swin).collect(),
+            resblocks,
+            decoder1,
             decoders,
-            head_norm: layer_norm(&model.head.norm, 1e-6),
-            conv2d0: conv_taps(&model.head.conv2d0),
-            conv1: conv_taps(&model.head.conv1),
+            head_norm: layer_norm(&head.norm, 1e-6),
+            conv2d0: conv_taps(&head.conv2d0),
+            conv1: conv_taps(&head.conv1),
             conv2: (conv2.taps, conv2.bias[0]),
         }
     }

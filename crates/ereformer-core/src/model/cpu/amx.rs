@@ -1,0 +1,762 @@
+//! Products of the linear layers on Intel's AMX tile unit, at single-precision accuracy.
+//!
+//! Xeons from Sapphire Rapids on have AMX: eight 1 KiB tile registers and a matrix unit whose
+//! `TDPBF16PS` multiplies a 16×32 bf16 tile by a 32×16 one into 16×16 f32 accumulators, 8,192
+//! multiply-adds an instruction. On the 2-core Xeon this was measured on, one core reaches
+//! about 2 TFLOP/s in bf16 against about 140 GFLOP/s of AVX-512 f32 FMAs.
+//!
+//! bf16 keeps 8 of f32's 24 significant bits, so a plain bf16 product would miss the golden
+//! tolerances by three orders of magnitude. Every f32 is instead split into three bf16,
+//! `x = hi + mid + lo`, each the nearest bf16 to what the ones before it leave; for normal
+//! numbers the split is exact. A product is then the sum of the six partial products of
+//! relative weight 2⁻¹⁶ or more,
+//!
+//! ```text
+//! hi·hi + hi·mid + mid·hi + hi·lo + lo·hi + mid·mid
+//! ```
+//!
+//! and what is left out (`mid·lo`, `lo·mid`, `lo·lo`) is below 2⁻²⁴ relative: f32 rounding.
+//! The tile unit multiplies bf16 exactly and accumulates in f32 with round-to-nearest-even, so
+//! the result is as accurate as an f32 FMA loop (against f64 its error measured 2–5× smaller
+//! than a sequential f32 loop's on the network's shapes). Six products at sixteen times the
+//! FMA rate leave the tile unit about 2.5× ahead of AVX-512.
+//!
+//! Layouts (bf16 stored as `u16`):
+//! * weights, [`TilePanels`]: `[panel][chunk][part][16][16][2]`: a panel is 16 output columns
+//!   (their count padded to even, so a kernel always covers 32), a chunk 32 inner rows, a part
+//!   one of hi/mid/lo; inside a tile the VNNI order the unit reads (pairs of inner rows
+//!   interleaved per column). The inner dimension is cut into segments (the whole of it, or
+//!   the two halves of the GRViT gate, which is applied to two inputs), each padded to whole
+//!   chunks, so a product with one segment starts at a chunk.
+//! * activations, packed by each task for its 32 rows: `[chunk][part][32][32]`, so one tile
+//!   (16 rows of a chunk) is 1 KiB of consecutive memory.
+//!
+//! A kernel call accumulates a 32 × 32 block of C in four tiles and runs all six products of a
+//! chunk before the next: the order `lo·hi, hi·hi, mid·hi, mid·mid, hi·mid, hi·lo` changes one
+//! operand pair at a time, so 24 tile products need 14 tile loads, not 24.
+//!
+//! Only used when [`super::isa::isa`] reports [`super::isa::Isa::Amx`]: the CPU has AMX-BF16,
+//! and the kernel granted this process the tile state (Linux `arch_prctl`).
+
+use std::cell::RefCell;
+
+/// Inner rows of one chunk (one tile's depth in bf16).
+const CHUNK: usize = 32;
+/// Rows of activations one kernel call covers (two tiles).
+const ROWS: usize = 32;
+/// u16 values of one tile (16 rows of 64 bytes).
+const TILE: usize = 512;
+
+/// Whether this CPU has AMX-BF16 and the OS lets this process use the tile registers
+/// (asked once; the permission is per process).
+pub fn available() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVAILABLE.get_or_init(detect)
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect() -> bool {
+    use std::arch::x86_64::__cpuid_count;
+    let leaf7 = __cpuid_count(7, 0);
+    let (amx_bf16, amx_tile) = (leaf7.edx & (1 << 22) != 0, leaf7.edx & (1 << 24) != 0);
+    if !(amx_bf16 && amx_tile) {
+        return false;
+    }
+    // Palette 1 must offer at least eight tiles of 16 rows × 64 bytes (every AMX CPU so far).
+    // Leaf 0x1D exists when AMX-TILE is reported.
+    let palette = __cpuid_count(0x1D, 1);
+    let (bytes_per_row, names, max_rows) = (
+        palette.ebx & 0xFFFF,
+        palette.ebx >> 16,
+        palette.ecx & 0xFFFF,
+    );
+    if bytes_per_row < 64 || names < 8 || max_rows < 16 {
+        return false;
+    }
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: asks the kernel for the tile-data state component; no memory is passed.
+    let granted =
+        unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
+    granted == 0
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect() -> bool {
+    false
+}
+
+/// Nearest bf16 (ties to even) and what it leaves, as f32.
+#[inline(always)]
+fn split_once(x: f32) -> (u16, f32) {
+    let bits = x.to_bits();
+    let rounded = bits.wrapping_add(0x7FFF + ((bits >> 16) & 1));
+    let hi = (rounded >> 16) as u16;
+    (hi, x - widen(hi))
+}
+
+#[inline(always)]
+fn widen(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+/// `x = hi + mid + lo` in bf16 (exact for normal `x` whose parts stay normal).
+#[inline(always)]
+fn split3(x: f32) -> [u16; 3] {
+    let (hi, r) = split_once(x);
+    let (mid, r) = split_once(r);
+    let (lo, _) = split_once(r);
+    [hi, mid, lo]
+}
+
+/// A right-hand operand `[k, n]` packed once, at load time, for the tile unit (see the module
+/// documentation for the layout).
+#[derive(Debug, Clone)]
+pub struct TilePanels {
+    data: Vec<u16>,
+    k: usize,
+    n: usize,
+    /// Inner rows of one segment (divides `k`).
+    seg: usize,
+    /// Chunks of one segment.
+    seg_chunks: usize,
+    /// Chunks of the whole inner dimension.
+    chunks: usize,
+    /// 16-column panels, even.
+    panels: usize,
+}
+
+impl TilePanels {
+    /// Packs a row-major `[k, n]` matrix whose inner dimension is used in segments of `seg`
+    /// rows (`seg` divides `k`; `seg = k` for one segment).
+    pub fn new(w: &[f32], k: usize, n: usize, seg: usize) -> Self {
+        assert!(w.len() >= k * n, "weight has {} values, not {k}×{n}", w.len());
+        assert!(seg > 0 && k % seg == 0, "segments of {seg} rows do not divide {k}");
+        let seg_chunks = seg.div_ceil(CHUNK);
+        let chunks = (k / seg) * seg_chunks;
+        let panels = n.div_ceil(16).next_multiple_of(2);
+        let mut data = vec![0u16; panels * chunks * 3 * TILE];
+        // One panel per task (the weights of a large network take a second or so serially).
+        use rayon::prelude::*;
+        data.par_chunks_mut(chunks * 3 * TILE)
+            .enumerate()
+            .for_each(|(p, panel)| {
+                for col in p * 16..n.min(p * 16 + 16) {
+                    let j = col - p * 16;
+                    for kk in 0..k {
+                        let (s, within) = (kk / seg, kk % seg);
+                        let chunk = s * seg_chunks + within / CHUNK;
+                        let row = within % CHUNK;
+                        let at = chunk * 3 * TILE + (row / 2) * 32 + j * 2 + (row & 1);
+                        for (q, v) in split3(w[kk * n + col]).into_iter().enumerate() {
+                            panel[at + q * TILE] = v;
+                        }
+                    }
+                }
+            });
+        Self {
+            data,
+            k,
+            n,
+            seg,
+            seg_chunks,
+            chunks,
+            panels,
+        }
+    }
+
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Inner rows of one segment.
+    pub fn segment(&self) -> usize {
+        self.seg
+    }
+
+    /// The values of the original `[k, n]` matrix: `hi + (mid + lo)`, which is exact for
+    /// normal values.
+    pub fn unpack(&self) -> Vec<f32> {
+        let mut w = vec![0.0; self.k * self.n];
+        for kk in 0..self.k {
+            let (s, within) = (kk / self.seg, kk % self.seg);
+            let chunk = s * self.seg_chunks + within / CHUNK;
+            let row = within % CHUNK;
+            for col in 0..self.n {
+                let (p, j) = (col / 16, col % 16);
+                let at =
+                    (p * self.chunks + chunk) * 3 * TILE + (row / 2) * 32 + j * 2 + (row & 1);
+                let [hi, mid, lo] = [0, 1, 2].map(|q| widen(self.data[at + q * TILE]));
+                w[kk * self.n + col] = hi + (mid + lo);
+            }
+        }
+        w
+    }
+}
+
+/// The tile shapes every kernel uses: tmm0–3 accumulators (16 rows × 16 f32), tmm4–5 two
+/// activation tiles (16 rows × 32 bf16), tmm6–7 two weight tiles (16 pair rows × 32 bf16).
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+/// Loads the tile configuration on this thread; [`release`] ends it.
+///
+/// # Safety
+/// [`available`] must have returned true.
+#[cfg(target_arch = "x86_64")]
+unsafe fn configure() {
+    let mut cfg = TileConfig {
+        palette: 1,
+        start_row: 0,
+        reserved: [0; 14],
+        colsb: [0; 16],
+        rows: [0; 16],
+    };
+    for t in 0..8 {
+        cfg.colsb[t] = 64;
+        cfg.rows[t] = 16;
+    }
+    std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly));
+}
+
+/// Returns the tile registers to their initial state (so the OS need not save them).
+///
+/// # Safety
+/// As for [`configure`].
+#[cfg(target_arch = "x86_64")]
+unsafe fn release() {
+    std::arch::asm!("tilerelease", options(nostack, nomem));
+}
+
+/// `C[32, 32] (+)= A·B` over `chunks` chunks, all six products: `a` the task's packed
+/// activations at its first chunk, `b0`/`b1` the two panels' tiles at the first chunk, `c`
+/// with a row stride of `ldc_bytes`; `load` adds to what `c` holds.
+///
+/// # Safety
+/// The tile configuration is loaded; every pointer covers what is read or written.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn block(
+    a: *const u16,
+    b0: *const u16,
+    b1: *const u16,
+    chunks: usize,
+    c: *mut f32,
+    ldc_bytes: usize,
+    load: bool,
+) {
+    use std::arch::asm;
+    let c16 = (c as *mut u8).add(16 * ldc_bytes);
+    if load {
+        asm!(
+            "tileloadd tmm0, [{c} + {s}*1]",
+            "tileloadd tmm1, [{c} + {s}*1 + 64]",
+            "tileloadd tmm2, [{d} + {s}*1]",
+            "tileloadd tmm3, [{d} + {s}*1 + 64]",
+            c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
+            options(nostack, readonly),
+        );
+    } else {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+    }
+    // Per chunk (bytes): activations hi/mid/lo at +0/+2048/+4096, their rows 16–31 1024
+    // further; weights hi/mid/lo at +0/+1024/+2048 of each panel. tmm4–5 hold an activation
+    // part, tmm6–7 a weight part. The next chunk's weights are fetched into L1 meanwhile: the
+    // tile registers are not renamed, so a tile load that misses L1 stalls the unit.
+    asm!(
+        "2:",
+        // lo·hi
+        "tileloadd tmm4, [{a} + {s}*1 + 4096]",
+        "tileloadd tmm5, [{a} + {s}*1 + 5120]",
+        "tileloadd tmm6, [{b0} + {s}*1]",
+        "tileloadd tmm7, [{b1} + {s}*1]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "prefetcht0 [{b0} + 3072]", "prefetcht0 [{b0} + 3136]", "prefetcht0 [{b0} + 3200]",
+        "prefetcht0 [{b0} + 3264]", "prefetcht0 [{b0} + 3328]", "prefetcht0 [{b0} + 3392]",
+        "prefetcht0 [{b0} + 3456]", "prefetcht0 [{b0} + 3520]", "prefetcht0 [{b0} + 3584]",
+        "prefetcht0 [{b0} + 3648]", "prefetcht0 [{b0} + 3712]", "prefetcht0 [{b0} + 3776]",
+        "prefetcht0 [{b0} + 3840]", "prefetcht0 [{b0} + 3904]", "prefetcht0 [{b0} + 3968]",
+        "prefetcht0 [{b0} + 4032]",
+        "prefetcht0 [{a} + 6144]", "prefetcht0 [{a} + 6208]", "prefetcht0 [{a} + 6272]",
+        "prefetcht0 [{a} + 6336]", "prefetcht0 [{a} + 6400]", "prefetcht0 [{a} + 6464]",
+        "prefetcht0 [{a} + 6528]", "prefetcht0 [{a} + 6592]", "prefetcht0 [{a} + 6656]",
+        "prefetcht0 [{a} + 6720]", "prefetcht0 [{a} + 6784]", "prefetcht0 [{a} + 6848]",
+        "prefetcht0 [{a} + 6912]", "prefetcht0 [{a} + 6976]", "prefetcht0 [{a} + 7040]",
+        "prefetcht0 [{a} + 7104]",
+        // hi·hi
+        "tileloadd tmm4, [{a} + {s}*1]",
+        "tileloadd tmm5, [{a} + {s}*1 + 1024]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "prefetcht0 [{b1} + 3072]", "prefetcht0 [{b1} + 3136]", "prefetcht0 [{b1} + 3200]",
+        "prefetcht0 [{b1} + 3264]", "prefetcht0 [{b1} + 3328]", "prefetcht0 [{b1} + 3392]",
+        "prefetcht0 [{b1} + 3456]", "prefetcht0 [{b1} + 3520]", "prefetcht0 [{b1} + 3584]",
+        "prefetcht0 [{b1} + 3648]", "prefetcht0 [{b1} + 3712]", "prefetcht0 [{b1} + 3776]",
+        "prefetcht0 [{b1} + 3840]", "prefetcht0 [{b1} + 3904]", "prefetcht0 [{b1} + 3968]",
+        "prefetcht0 [{b1} + 4032]",
+        "prefetcht0 [{a} + 7168]", "prefetcht0 [{a} + 7232]", "prefetcht0 [{a} + 7296]",
+        "prefetcht0 [{a} + 7360]", "prefetcht0 [{a} + 7424]", "prefetcht0 [{a} + 7488]",
+        "prefetcht0 [{a} + 7552]", "prefetcht0 [{a} + 7616]", "prefetcht0 [{a} + 7680]",
+        "prefetcht0 [{a} + 7744]", "prefetcht0 [{a} + 7808]", "prefetcht0 [{a} + 7872]",
+        "prefetcht0 [{a} + 7936]", "prefetcht0 [{a} + 8000]", "prefetcht0 [{a} + 8064]",
+        "prefetcht0 [{a} + 8128]",
+        // mid·hi
+        "tileloadd tmm4, [{a} + {s}*1 + 2048]",
+        "tileloadd tmm5, [{a} + {s}*1 + 3072]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "prefetcht0 [{b0} + 4096]", "prefetcht0 [{b0} + 4160]", "prefetcht0 [{b0} + 4224]",
+        "prefetcht0 [{b0} + 4288]", "prefetcht0 [{b0} + 4352]", "prefetcht0 [{b0} + 4416]",
+        "prefetcht0 [{b0} + 4480]", "prefetcht0 [{b0} + 4544]", "prefetcht0 [{b0} + 4608]",
+        "prefetcht0 [{b0} + 4672]", "prefetcht0 [{b0} + 4736]", "prefetcht0 [{b0} + 4800]",
+        "prefetcht0 [{b0} + 4864]", "prefetcht0 [{b0} + 4928]", "prefetcht0 [{b0} + 4992]",
+        "prefetcht0 [{b0} + 5056]",
+        "prefetcht0 [{a} + 8192]", "prefetcht0 [{a} + 8256]", "prefetcht0 [{a} + 8320]",
+        "prefetcht0 [{a} + 8384]", "prefetcht0 [{a} + 8448]", "prefetcht0 [{a} + 8512]",
+        "prefetcht0 [{a} + 8576]", "prefetcht0 [{a} + 8640]", "prefetcht0 [{a} + 8704]",
+        "prefetcht0 [{a} + 8768]", "prefetcht0 [{a} + 8832]", "prefetcht0 [{a} + 8896]",
+        "prefetcht0 [{a} + 8960]", "prefetcht0 [{a} + 9024]", "prefetcht0 [{a} + 9088]",
+        "prefetcht0 [{a} + 9152]",
+        // mid·mid
+        "tileloadd tmm6, [{b0} + {s}*1 + 1024]",
+        "tileloadd tmm7, [{b1} + {s}*1 + 1024]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "prefetcht0 [{b1} + 4096]", "prefetcht0 [{b1} + 4160]", "prefetcht0 [{b1} + 4224]",
+        "prefetcht0 [{b1} + 4288]", "prefetcht0 [{b1} + 4352]", "prefetcht0 [{b1} + 4416]",
+        "prefetcht0 [{b1} + 4480]", "prefetcht0 [{b1} + 4544]", "prefetcht0 [{b1} + 4608]",
+        "prefetcht0 [{b1} + 4672]", "prefetcht0 [{b1} + 4736]", "prefetcht0 [{b1} + 4800]",
+        "prefetcht0 [{b1} + 4864]", "prefetcht0 [{b1} + 4928]", "prefetcht0 [{b1} + 4992]",
+        "prefetcht0 [{b1} + 5056]",
+        "prefetcht0 [{a} + 9216]", "prefetcht0 [{a} + 9280]", "prefetcht0 [{a} + 9344]",
+        "prefetcht0 [{a} + 9408]", "prefetcht0 [{a} + 9472]", "prefetcht0 [{a} + 9536]",
+        "prefetcht0 [{a} + 9600]", "prefetcht0 [{a} + 9664]", "prefetcht0 [{a} + 9728]",
+        "prefetcht0 [{a} + 9792]", "prefetcht0 [{a} + 9856]", "prefetcht0 [{a} + 9920]",
+        "prefetcht0 [{a} + 9984]", "prefetcht0 [{a} + 10048]", "prefetcht0 [{a} + 10112]",
+        "prefetcht0 [{a} + 10176]",
+        // hi·mid
+        "tileloadd tmm4, [{a} + {s}*1]",
+        "tileloadd tmm5, [{a} + {s}*1 + 1024]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "prefetcht0 [{b0} + 5120]", "prefetcht0 [{b0} + 5184]", "prefetcht0 [{b0} + 5248]",
+        "prefetcht0 [{b0} + 5312]", "prefetcht0 [{b0} + 5376]", "prefetcht0 [{b0} + 5440]",
+        "prefetcht0 [{b0} + 5504]", "prefetcht0 [{b0} + 5568]", "prefetcht0 [{b0} + 5632]",
+        "prefetcht0 [{b0} + 5696]", "prefetcht0 [{b0} + 5760]", "prefetcht0 [{b0} + 5824]",
+        "prefetcht0 [{b0} + 5888]", "prefetcht0 [{b0} + 5952]", "prefetcht0 [{b0} + 6016]",
+        "prefetcht0 [{b0} + 6080]",
+        "prefetcht0 [{a} + 10240]", "prefetcht0 [{a} + 10304]", "prefetcht0 [{a} + 10368]",
+        "prefetcht0 [{a} + 10432]", "prefetcht0 [{a} + 10496]", "prefetcht0 [{a} + 10560]",
+        "prefetcht0 [{a} + 10624]", "prefetcht0 [{a} + 10688]", "prefetcht0 [{a} + 10752]",
+        "prefetcht0 [{a} + 10816]", "prefetcht0 [{a} + 10880]", "prefetcht0 [{a} + 10944]",
+        "prefetcht0 [{a} + 11008]", "prefetcht0 [{a} + 11072]", "prefetcht0 [{a} + 11136]",
+        "prefetcht0 [{a} + 11200]",
+        // hi·lo
+        "tileloadd tmm6, [{b0} + {s}*1 + 2048]",
+        "tileloadd tmm7, [{b1} + {s}*1 + 2048]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "prefetcht0 [{b1} + 5120]", "prefetcht0 [{b1} + 5184]", "prefetcht0 [{b1} + 5248]",
+        "prefetcht0 [{b1} + 5312]", "prefetcht0 [{b1} + 5376]", "prefetcht0 [{b1} + 5440]",
+        "prefetcht0 [{b1} + 5504]", "prefetcht0 [{b1} + 5568]", "prefetcht0 [{b1} + 5632]",
+        "prefetcht0 [{b1} + 5696]", "prefetcht0 [{b1} + 5760]", "prefetcht0 [{b1} + 5824]",
+        "prefetcht0 [{b1} + 5888]", "prefetcht0 [{b1} + 5952]", "prefetcht0 [{b1} + 6016]",
+        "prefetcht0 [{b1} + 6080]",
+        "prefetcht0 [{a} + 11264]", "prefetcht0 [{a} + 11328]", "prefetcht0 [{a} + 11392]",
+        "prefetcht0 [{a} + 11456]", "prefetcht0 [{a} + 11520]", "prefetcht0 [{a} + 11584]",
+        "prefetcht0 [{a} + 11648]", "prefetcht0 [{a} + 11712]", "prefetcht0 [{a} + 11776]",
+        "prefetcht0 [{a} + 11840]", "prefetcht0 [{a} + 11904]", "prefetcht0 [{a} + 11968]",
+        "prefetcht0 [{a} + 12032]", "prefetcht0 [{a} + 12096]", "prefetcht0 [{a} + 12160]",
+        "prefetcht0 [{a} + 12224]",
+        "add {a}, 6144",
+        "add {b0}, 3072",
+        "add {b1}, 3072",
+        "dec {n}",
+        "jnz 2b",
+        a = inout(reg) a => _,
+        b0 = inout(reg) b0 => _,
+        b1 = inout(reg) b1 => _,
+        n = inout(reg) chunks => _,
+        s = in(reg) 64usize,
+        options(nostack, readonly),
+    );
+    asm!(
+        "tilestored [{c} + {s}*1], tmm0",
+        "tilestored [{c} + {s}*1 + 64], tmm1",
+        "tilestored [{d} + {s}*1], tmm2",
+        "tilestored [{d} + {s}*1 + 64], tmm3",
+        c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
+        options(nostack),
+    );
+}
+
+/// Splits `rows ≤ 32` rows of activations (row stride `lda`), the inner columns of segments
+/// `0..segments` (`seg` columns each, from the start of `a`), into `out` as
+/// `[chunk][part][32][32]`; rows past `rows` and columns past a segment's end are zero.
+///
+/// # Safety
+/// The CPU has AVX-512F; `a` holds `rows` rows of `segments · seg` columns at stride `lda`;
+/// `out` holds `3 · chunks · 1024` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn pack_activations(
+    a: &[f32],
+    lda: usize,
+    rows: usize,
+    seg: usize,
+    seg_chunks: usize,
+    segments: usize,
+    out: &mut [u16],
+) {
+    use std::arch::x86_64::*;
+    let chunks = segments * seg_chunks;
+    let part = ROWS * CHUNK;
+    assert!(out.len() >= 3 * chunks * part);
+    assert!(rows <= ROWS && (rows == 0 || (rows - 1) * lda + segments * seg <= a.len()));
+    let ones = _mm512_set1_epi32(1);
+    let half = _mm512_set1_epi32(0x7FFF);
+    let high = _mm512_set1_epi32(0xFFFF_0000u32 as i32);
+    // Nearest bf16 of 16 values (ties to even): as f32 and as 16 packed u16.
+    let round = |x: __m512| {
+        let bits = _mm512_castps_si512(x);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(bits), ones);
+        let r = _mm512_add_epi32(bits, _mm512_add_epi32(half, lsb));
+        (
+            _mm512_castsi512_ps(_mm512_and_si512(r, high)),
+            _mm512_cvtepi32_epi16(_mm512_srli_epi32::<16>(r)),
+        )
+    };
+    let dst = out.as_mut_ptr();
+    for ch in 0..chunks {
+        let (s, j) = (ch / seg_chunks, ch % seg_chunks);
+        let col0 = s * seg + j * CHUNK;
+        let width = CHUNK.min(seg - j * CHUNK);
+        for r in 0..ROWS {
+            for h in 0..2 {
+                let cols = if r < rows {
+                    16usize.min(width.saturating_sub(h * 16))
+                } else {
+                    0
+                };
+                let x = if cols == 0 {
+                    _mm512_setzero_ps()
+                } else {
+                    let src = a.as_ptr().add(r * lda + col0 + h * 16);
+                    _mm512_maskz_loadu_ps(((1u32 << cols) - 1) as u16, src)
+                };
+                let (hi, hi16) = round(x);
+                let r1 = _mm512_sub_ps(x, hi);
+                let (mid, mid16) = round(r1);
+                let (_, lo16) = round(_mm512_sub_ps(r1, mid));
+                let at = ch * 3 * part + r * CHUNK + h * 16;
+                _mm256_storeu_si256(dst.add(at) as *mut __m256i, hi16);
+                _mm256_storeu_si256(dst.add(part + at) as *mut __m256i, mid16);
+                _mm256_storeu_si256(dst.add(2 * part + at) as *mut __m256i, lo16);
+            }
+        }
+    }
+}
+
+/// Prefetches one chunk of activations (6 KiB at `a`) and of two weight panels (3 KiB at
+/// `b0`, `b1`), and `rows` rows of 32 f32 of C at `c` (row stride `ldc` values).
+///
+/// # Safety
+/// None needed for correctness (prefetches never fault); `c` rows must be computable
+/// addresses (inside or one past the C buffer).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn prefetch_block(
+    a: *const u16,
+    b0: *const u16,
+    b1: *const u16,
+    c: *const f32,
+    ldc: usize,
+    rows: usize,
+) {
+    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    for line in 0..96 {
+        _mm_prefetch::<_MM_HINT_T0>((a as *const i8).wrapping_add(line * 64));
+    }
+    for line in 0..48 {
+        _mm_prefetch::<_MM_HINT_T0>((b0 as *const i8).wrapping_add(line * 64));
+        _mm_prefetch::<_MM_HINT_T0>((b1 as *const i8).wrapping_add(line * 64));
+    }
+    for r in 0..rows {
+        let row = c.wrapping_add(r * ldc) as *const i8;
+        _mm_prefetch::<_MM_HINT_T0>(row);
+        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(64));
+    }
+}
+
+thread_local! {
+    /// Each thread's packed activations (grown to the largest product, then reused).
+    static PACKED: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
+}
+
+/// 32 × 32 f32 for the tiles at the edges of C.
+#[repr(C, align(64))]
+struct EdgeTile([f32; ROWS * 32]);
+
+/// `C[m, n] (+)= A[m, from..from+len] · B[from..from+len, :]`, `a` starting at column `from`
+/// (row stride `lda`), C row stride `ldc`; `from` and `len` whole segments of `tp`. Parallel
+/// over 32-row blocks × groups of panel pairs when `threads`.
+///
+/// # Panics
+/// When [`available`] is false, or the views or segments are out of range.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_rows(
+    a: &[f32],
+    lda: usize,
+    m: usize,
+    tp: &TilePanels,
+    from: usize,
+    len: usize,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+    threads: bool,
+) {
+    assert!(available(), "the AMX path needs AMX-BF16 and the OS's tile permission");
+    let n = tp.n;
+    assert!(
+        from % tp.seg == 0 && len % tp.seg == 0 && from + len <= tp.k,
+        "rows {from}..{} are not whole {}-row segments of a {}-row weight",
+        from + len,
+        tp.seg,
+        tp.k
+    );
+    if m == 0 || n == 0 || len == 0 {
+        return;
+    }
+    assert!((m - 1) * lda + len <= a.len(), "A view out of bounds");
+    assert!((m - 1) * ldc + n <= c.len(), "C view out of bounds");
+    #[cfg(target_arch = "x86_64")]
+    {
+        let segments = len / tp.seg;
+        let chunks = segments * tp.seg_chunks;
+        let first_chunk = (from / tp.seg) * tp.seg_chunks;
+        let pairs = tp.panels / 2;
+        let row_blocks = m.div_ceil(ROWS);
+        let workers = if threads && 2 * m * n * len >= 1 << 21 {
+            rayon::current_num_threads()
+        } else {
+            1
+        };
+        // Enough tasks for the workers, splitting the columns only when the rows are too few.
+        let groups = (2 * workers).div_ceil(row_blocks).clamp(1, pairs);
+        let per_group = pairs.div_ceil(groups);
+        let groups = pairs.div_ceil(per_group);
+        let a_len = chunks * 3 * ROWS * CHUNK;
+        let cptr = super::gemm::SendPtr(c.as_mut_ptr());
+        let run = |task: usize| {
+            let (rb, g) = (task / groups, task % groups);
+            let r0 = rb * ROWS;
+            let rows = ROWS.min(m - r0);
+            PACKED.with(|packed| {
+                let mut packed = packed.borrow_mut();
+                if packed.len() < a_len {
+                    packed.resize(a_len, 0);
+                }
+                let mut edge = EdgeTile([0.0; ROWS * 32]);
+                // SAFETY: `available()` implies AVX-512F (`isa()` ranks AMX above it) and
+                // the tile permission; `a` holds the rows (asserted above), `packed` the
+                // parts; the B offsets stay inside `tp.data` (a panel holds `tp.chunks`
+                // chunks, the product reads `first_chunk..first_chunk+chunks`);
+                // tasks write disjoint 32×32 tiles of C, full ones in place (inside `c`: rows
+                // `< m`, columns `< n`), edge ones through `edge`.
+                unsafe {
+                    pack_activations(
+                        &a[r0 * lda..],
+                        lda,
+                        rows,
+                        tp.seg,
+                        tp.seg_chunks,
+                        segments,
+                        &mut packed,
+                    );
+                    configure();
+                    for pair in g * per_group..((g + 1) * per_group).min(pairs) {
+                        let col0 = pair * 32;
+                        let cols = 32.min(n - col0);
+                        let b0 = tp
+                            .data
+                            .as_ptr()
+                            .add((2 * pair * tp.chunks + first_chunk) * 3 * TILE);
+                        let b1 = b0.add(tp.chunks * 3 * TILE);
+                        let ct = cptr.get().add(r0 * ldc + col0);
+                        // The block's C rows, and the next block's first chunk, into L1 while
+                        // this one computes (its first tile loads would stall otherwise).
+                        prefetch_block(
+                            packed.as_ptr(),
+                            b0.add(2 * tp.chunks * 3 * TILE),
+                            b1.add(2 * tp.chunks * 3 * TILE),
+                            ct,
+                            ldc,
+                            rows,
+                        );
+                        if rows == ROWS && cols == 32 {
+                            block(
+                                packed.as_ptr(),
+                                b0,
+                                b1,
+                                chunks,
+                                ct,
+                                ldc * 4,
+                                accumulate,
+                            );
+                        } else {
+                            if accumulate {
+                                for r in 0..rows {
+                                    std::ptr::copy_nonoverlapping(
+                                        ct.add(r * ldc),
+                                        edge.0.as_mut_ptr().add(r * 32),
+                                        cols,
+                                    );
+                                }
+                            }
+                            let e = edge.0.as_mut_ptr();
+                            block(
+                                packed.as_ptr(),
+                                b0,
+                                b1,
+                                chunks,
+                                e,
+                                128,
+                                accumulate,
+                            );
+                            for r in 0..rows {
+                                std::ptr::copy_nonoverlapping(e.add(r * 32), ct.add(r * ldc), cols);
+                            }
+                        }
+                    }
+                    release();
+                }
+            });
+        };
+        let tasks = row_blocks * groups;
+        if workers > 1 && tasks > 1 {
+            use rayon::prelude::*;
+            (0..tasks).into_par_iter().for_each(run);
+        } else {
+            (0..tasks).for_each(run);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("AMX is x86-64 only");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pseudo_random(count: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..count)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) as f32
+            })
+            .collect()
+    }
+
+    #[test]
+    fn three_bf16_parts_hold_every_bit_of_an_f32() {
+        let mut values = pseudo_random(10_000, 1);
+        values.extend([0.0, -0.0, 1.0, -1.0, 3.0e-30, -7.5e30, f32::EPSILON, 1.0 + f32::EPSILON]);
+        for (i, v) in values.iter_mut().enumerate() {
+            *v *= 10f32.powi((i % 13) as i32 - 6);
+        }
+        let tp = TilePanels::new(&values, 100, 100, 50);
+        let back = tp.unpack();
+        for (x, y) in values[..10_000].iter().zip(&back) {
+            assert_eq!(x.to_bits(), y.to_bits(), "{x} came back as {y}");
+        }
+    }
+
+    /// Against an f64 product: no worse than 2⁻²² of Σ|a||b| per element (a sequential f32
+    /// loop's bound is about k·2⁻²⁴ of it).
+    fn check(m: usize, k: usize, n: usize, seg: usize, from: usize, len: usize, accumulate: bool) {
+        let a = pseudo_random(m * k, 2);
+        let b = pseudo_random(k * n, 3);
+        let tp = TilePanels::new(&b, k, n, seg);
+        let mut got = pseudo_random(m * n, 4);
+        let start = got.clone();
+        gemm_rows(&a[from..], k, m, &tp, from, len, &mut got, n, accumulate, true);
+        for r in 0..m {
+            for j in 0..n {
+                let (mut want, mut size) = (0f64, 0f64);
+                for kk in from..from + len {
+                    let p = a[r * k + kk] as f64 * b[kk * n + j] as f64;
+                    want += p;
+                    size += p.abs();
+                }
+                if accumulate {
+                    want += start[r * n + j] as f64;
+                    size += (start[r * n + j] as f64).abs();
+                }
+                let err = (got[r * n + j] as f64 - want).abs();
+                assert!(
+                    err <= size * 2f64.powi(-22) + 1e-30,
+                    "{m}x{k}x{n} seg {seg} rows {from}+{len} acc {accumulate} at ({r}, {j}): {err} of {size}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn tile_products_match_f64_at_every_edge() {
+        if !available() {
+            eprintln!("skipped: this CPU or OS offers no AMX-BF16 (the AVX-512 path runs instead)");
+            return;
+        }
+        // Rows and columns not multiples of 32 (and below one tile), inner sizes below, at and
+        // across a chunk, two segments used apart and together, overwrite and accumulate,
+        // one thread and several.
+        for (m, k, n, seg, from, len) in [
+            (100, 96, 288, 96, 0, 96),
+            (33, 40, 47, 40, 0, 40),
+            (5, 7, 3, 7, 0, 7),
+            (64, 384, 64, 384, 0, 384),
+            (70, 12, 20, 6, 6, 6),
+            (70, 12, 20, 6, 0, 12),
+            (31, 192, 100, 96, 96, 96),
+            (600, 64, 96, 64, 0, 64),
+        ] {
+            for accumulate in [false, true] {
+                check(m, k, n, seg, from, len, accumulate);
+            }
+        }
+    }
+}
