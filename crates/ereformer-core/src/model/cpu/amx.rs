@@ -76,8 +76,13 @@ fn detect() -> bool {
     const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
     const XFEATURE_XTILEDATA: libc::c_long = 18;
     // SAFETY: asks the kernel for the tile-data state component; no memory is passed.
-    let granted =
-        unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
+    let granted = unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        )
+    };
     granted == 0
 }
 
@@ -130,8 +135,15 @@ impl TilePanels {
     /// Packs a row-major `[k, n]` matrix whose inner dimension is used in segments of `seg`
     /// rows (`seg` divides `k`; `seg = k` for one segment).
     pub fn new(w: &[f32], k: usize, n: usize, seg: usize) -> Self {
-        assert!(w.len() >= k * n, "weight has {} values, not {k}×{n}", w.len());
-        assert!(seg > 0 && k % seg == 0, "segments of {seg} rows do not divide {k}");
+        assert!(
+            w.len() >= k * n,
+            "weight has {} values, not {k}×{n}",
+            w.len()
+        );
+        assert!(
+            seg > 0 && k % seg == 0,
+            "segments of {seg} rows do not divide {k}"
+        );
         let seg_chunks = seg.div_ceil(CHUNK);
         let chunks = (k / seg) * seg_chunks;
         let panels = n.div_ceil(16).next_multiple_of(2);
@@ -188,8 +200,7 @@ impl TilePanels {
             let row = within % CHUNK;
             for col in 0..self.n {
                 let (p, j) = (col / 16, col % 16);
-                let at =
-                    (p * self.chunks + chunk) * 3 * TILE + (row / 2) * 32 + j * 2 + (row & 1);
+                let at = (p * self.chunks + chunk) * 3 * TILE + (row / 2) * 32 + j * 2 + (row & 1);
                 let [hi, mid, lo] = [0, 1, 2].map(|q| widen(self.data[at + q * TILE]));
                 w[kk * self.n + col] = hi + (mid + lo);
             }
@@ -546,7 +557,10 @@ pub fn gemm_rows(
     accumulate: bool,
     threads: bool,
 ) {
-    assert!(available(), "the AMX path needs AMX-BF16 and the OS's tile permission");
+    assert!(
+        available(),
+        "the AMX path needs AMX-BF16 and the OS's tile permission"
+    );
     let n = tp.n;
     assert!(
         from % tp.seg == 0 && len % tp.seg == 0 && from + len <= tp.k,
@@ -625,15 +639,7 @@ pub fn gemm_rows(
                             rows,
                         );
                         if rows == ROWS && cols == 32 {
-                            block(
-                                packed.as_ptr(),
-                                b0,
-                                b1,
-                                chunks,
-                                ct,
-                                ldc * 4,
-                                accumulate,
-                            );
+                            block(packed.as_ptr(), b0, b1, chunks, ct, ldc * 4, accumulate);
                         } else {
                             if accumulate {
                                 for r in 0..rows {
@@ -645,15 +651,7 @@ pub fn gemm_rows(
                                 }
                             }
                             let e = edge.0.as_mut_ptr();
-                            block(
-                                packed.as_ptr(),
-                                b0,
-                                b1,
-                                chunks,
-                                e,
-                                128,
-                                accumulate,
-                            );
+                            block(packed.as_ptr(), b0, b1, chunks, e, 128, accumulate);
                             for r in 0..rows {
                                 std::ptr::copy_nonoverlapping(e.add(r * 32), ct.add(r * ldc), cols);
                             }
@@ -694,7 +692,16 @@ mod tests {
     #[test]
     fn three_bf16_parts_hold_every_bit_of_an_f32() {
         let mut values = pseudo_random(10_000, 1);
-        values.extend([0.0, -0.0, 1.0, -1.0, 3.0e-30, -7.5e30, f32::EPSILON, 1.0 + f32::EPSILON]);
+        values.extend([
+            0.0,
+            -0.0,
+            1.0,
+            -1.0,
+            3.0e-30,
+            -7.5e30,
+            f32::EPSILON,
+            1.0 + f32::EPSILON,
+        ]);
         for (i, v) in values.iter_mut().enumerate() {
             *v *= 10f32.powi((i % 13) as i32 - 6);
         }
@@ -713,7 +720,18 @@ mod tests {
         let tp = TilePanels::new(&b, k, n, seg);
         let mut got = pseudo_random(m * n, 4);
         let start = got.clone();
-        gemm_rows(&a[from..], k, m, &tp, from, len, &mut got, n, accumulate, true);
+        gemm_rows(
+            &a[from..],
+            k,
+            m,
+            &tp,
+            from,
+            len,
+            &mut got,
+            n,
+            accumulate,
+            true,
+        );
         for r in 0..m {
             for j in 0..n {
                 let (mut want, mut size) = (0f64, 0f64);

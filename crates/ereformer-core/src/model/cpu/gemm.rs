@@ -1058,11 +1058,17 @@ mod tests {
         // f32 panels); either way a product in two segments (the GRViT gate's [x ; s])
         // equals matrixmultiply's.
         let (m, d, n) = (70, 64, 160);
-        let a: Vec<f32> = (0..m * 2 * d).map(|i| ((i * 13) % 29) as f32 * 0.07 - 1.0).collect();
-        let w: Vec<f32> = (0..2 * d * n).map(|i| ((i * 5) % 31) as f32 * 0.03 - 0.45).collect();
+        let a: Vec<f32> = (0..m * 2 * d)
+            .map(|i| ((i * 13) % 29) as f32 * 0.07 - 1.0)
+            .collect();
+        let w: Vec<f32> = (0..2 * d * n)
+            .map(|i| ((i * 5) % 31) as f32 * 0.03 - 0.45)
+            .collect();
         let gate = Linear::with_segments(w.clone(), None, 2 * d, n, d);
         assert_eq!(gate.weight.on_tiles(), isa() == Isa::Amx);
-        assert!(!Linear::new(w[..2 * d * 96].to_vec(), None, 2 * d, 96).weight.on_tiles());
+        assert!(!Linear::new(w[..2 * d * 96].to_vec(), None, 2 * d, 96)
+            .weight
+            .on_tiles());
         assert_eq!(gate.weight.unpack(), w);
         let mut want = vec![0.0; m * n];
         gemm_with(
@@ -1125,7 +1131,17 @@ mod tests {
                             );
                         }
                         tile(
-                            level, rows, &a, k, pb.panels(), stride, panels, k, &mut got, n, cols,
+                            level,
+                            rows,
+                            &a,
+                            k,
+                            pb.panels(),
+                            stride,
+                            panels,
+                            k,
+                            &mut got,
+                            n,
+                            cols,
                             accumulate,
                         );
                         let diff = want
