@@ -985,6 +985,13 @@ impl SendPtr {
 mod tests {
     use super::*;
 
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
     #[test]
     fn packed_product_matches_matrixmultiply() {
         // Edges: rows not a multiple of 6 or 48, columns not of 16, one row, long k, few rows
@@ -1020,11 +1027,7 @@ mod tests {
                 );
                 let mut got = vec![1.0; m * n];
                 packed_gemm(&a, k, m, &pb, &mut got, n, accumulate);
-                let diff = want
-                    .iter()
-                    .zip(&got)
-                    .map(|(x, y)| (x - y).abs())
-                    .fold(0.0, f32::max);
+                let diff = max_diff(&want, &got);
                 assert!(diff < 1e-3, "{m}x{k}x{n} accumulate {accumulate}: {diff}");
             }
             // Rows from..from+len of B against the columns from..from+len of A.
@@ -1042,11 +1045,7 @@ mod tests {
                 );
                 let mut got = vec![0.0; m * n];
                 packed_gemm_rows(&a[from..], k, m, &pb, from, len, &mut got, n, false, true);
-                let diff = want
-                    .iter()
-                    .zip(&got)
-                    .map(|(x, y)| (x - y).abs())
-                    .fold(0.0, f32::max);
+                let diff = max_diff(&want, &got);
                 assert!(diff < 1e-3, "{m}x{k}x{n} rows {from}+{len}: {diff}");
             }
         }
@@ -1083,11 +1082,7 @@ mod tests {
         let mut got = vec![0.0; m * n];
         gate.forward_cols(&a, m, 2 * d, &mut got, n, false, 0, d);
         gate.forward_cols(&a[d..], m, 2 * d, &mut got, n, true, d, d);
-        let diff = want
-            .iter()
-            .zip(&got)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f32::max);
+        let diff = max_diff(&want, &got);
         assert!(diff < 1e-4, "two segments against one product: {diff}");
     }
 
@@ -1144,11 +1139,7 @@ mod tests {
                             cols,
                             accumulate,
                         );
-                        let diff = want
-                            .iter()
-                            .zip(&got)
-                            .map(|(p, q)| (p - q).abs())
-                            .fold(0.0, f32::max);
+                        let diff = max_diff(&want, &got);
                         assert!(
                             diff < 1e-4,
                             "{level:?} rows {rows} panels {panels} cols {cols} accumulate {accumulate}: {diff}"
