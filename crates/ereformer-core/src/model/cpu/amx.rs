@@ -3,7 +3,7 @@
 //! Xeons from Sapphire Rapids on have AMX: eight 1 KiB tile registers and a matrix unit whose
 //! `TDPBF16PS` multiplies a 16×32 bf16 tile by a 32×16 one into 16×16 f32 accumulators, 8,192
 //! multiply-adds an instruction. On the 2-core Xeon this was measured on, one core reaches
-//! about 2 TFLOP/s in bf16 against about 140 GFLOP/s of AVX-512 f32 FMAs.
+//! about 2 TFLOP/s in bf16 against about 130 GFLOP/s of AVX-512 f32 FMAs.
 //!
 //! bf16 keeps 8 of f32's 24 significant bits, so a plain bf16 product would miss the golden
 //! tolerances by three orders of magnitude. Every f32 is instead split into three bf16,
@@ -19,7 +19,8 @@
 //! The tile unit multiplies bf16 exactly and accumulates in f32 with round-to-nearest-even, so
 //! the result is as accurate as an f32 FMA loop (against f64 its error measured 2–5× smaller
 //! than a sequential f32 loop's on the network's shapes). Six products at sixteen times the
-//! FMA rate leave the tile unit about 2.5× ahead of AVX-512.
+//! FMA rate leave the tile unit about 2.5× ahead of AVX-512 in a loop that stays in L1; on the
+//! network's wide products, fed from L2, it measured 1.1–1.8× ahead.
 //!
 //! Layouts (bf16 stored as `u16`):
 //! * weights, [`TilePanels`]: `[panel][chunk][part][16][16][2]`: a panel is 16 output columns
