@@ -582,19 +582,9 @@ pub fn gemm_rows(
         let first_chunk = (from / tp.seg) * tp.seg_chunks;
         let pairs = tp.panels / 2;
         let row_blocks = m.div_ceil(ROWS);
-        let workers = if threads && 2 * m * n * len >= 1 << 21 {
-            rayon::current_num_threads()
-        } else {
-            1
-        };
-        // Enough tasks for the workers, splitting the columns only when the rows are too few.
-        let groups = (2 * workers).div_ceil(row_blocks).clamp(1, pairs);
-        let per_group = pairs.div_ceil(groups);
-        let groups = pairs.div_ceil(per_group);
         let a_len = chunks * 3 * ROWS * CHUNK;
         let cptr = super::gemm::SendPtr(c.as_mut_ptr());
-        let run = |task: usize| {
-            let (rb, g) = (task / groups, task % groups);
+        let run = |rb: usize, group: std::ops::Range<usize>| {
             let r0 = rb * ROWS;
             let rows = ROWS.min(m - r0);
             PACKED.with(|packed| {
@@ -620,7 +610,7 @@ pub fn gemm_rows(
                         &mut packed,
                     );
                     configure();
-                    for pair in g * per_group..((g + 1) * per_group).min(pairs) {
+                    for pair in group {
                         let col0 = pair * 32;
                         let cols = 32.min(n - col0);
                         let b0 = tp
@@ -662,13 +652,7 @@ pub fn gemm_rows(
                 }
             });
         };
-        let tasks = row_blocks * groups;
-        if workers > 1 && tasks > 1 {
-            use rayon::prelude::*;
-            (0..tasks).into_par_iter().for_each(run);
-        } else {
-            (0..tasks).for_each(run);
-        }
+        super::gemm::for_each_task(threads, 2 * m * n * len, row_blocks, pairs, 1, run);
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("AMX is x86-64 only");

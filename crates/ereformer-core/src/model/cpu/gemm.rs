@@ -810,23 +810,13 @@ pub fn packed_gemm_rows(
     let mr = tile_rows(level);
     let panels = n.div_ceil(NB);
     let row_blocks = m.div_ceil(MC);
-    let workers = if threads && 2 * m * n * k >= 1 << 21 {
-        rayon::current_num_threads()
-    } else {
-        1
-    };
-    // Enough tasks for the workers, splitting the panels only when the rows are too few.
-    let panel_groups = (2 * workers).div_ceil(row_blocks).clamp(1, panels);
-    let per_group = panels.div_ceil(panel_groups).next_multiple_of(pair);
-    let panel_groups = panels.div_ceil(per_group);
     let panel_stride = pb.k * NB;
     let cptr = SendPtr(c.as_mut_ptr());
     let c_len = c.len();
-    let run = |task: usize| {
-        let (rb, g) = (task / panel_groups, task % panel_groups);
+    let run = |rb: usize, group: std::ops::Range<usize>| {
         let r0 = rb * MC;
         let rows = MC.min(m - r0);
-        let (mut p, end) = (g * per_group, ((g + 1) * per_group).min(panels));
+        let (mut p, end) = (group.start, group.end);
         while p < end {
             let span = pair.min(end - p);
             let cols = (span * NB).min(n - p * NB);
@@ -859,12 +849,39 @@ pub fn packed_gemm_rows(
             p += span;
         }
     };
-    let tasks = row_blocks * panel_groups;
+    for_each_task(threads, 2 * m * n * k, row_blocks, panels, pair, run);
+}
+
+/// Runs the tasks of a product cut into `row_blocks` blocks of rows × groups of `units` column
+/// units (a group holds a multiple of `multiple` units): `run(row_block, units of the group)`.
+/// With `threads` and at least 2²¹ flops (`flop`), as many tasks as keep every worker busy
+/// twice over, splitting the columns only when the row blocks are too few; else serially.
+pub(super) fn for_each_task(
+    threads: bool,
+    flop: usize,
+    row_blocks: usize,
+    units: usize,
+    multiple: usize,
+    run: impl Fn(usize, std::ops::Range<usize>) + Sync,
+) {
+    let workers = if threads && flop >= 1 << 21 {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    let groups = (2 * workers).div_ceil(row_blocks).clamp(1, units);
+    let per_group = units.div_ceil(groups).next_multiple_of(multiple);
+    let groups = units.div_ceil(per_group);
+    let task = |t: usize| {
+        let (rb, g) = (t / groups, t % groups);
+        run(rb, g * per_group..((g + 1) * per_group).min(units));
+    };
+    let tasks = row_blocks * groups;
     if workers > 1 && tasks > 1 {
         use rayon::prelude::*;
-        (0..tasks).into_par_iter().for_each(run);
+        (0..tasks).into_par_iter().for_each(task);
     } else {
-        (0..tasks).for_each(run);
+        (0..tasks).for_each(task);
     }
 }
 
