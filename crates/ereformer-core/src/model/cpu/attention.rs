@@ -117,6 +117,55 @@ impl CpuWindows {
             });
     }
 
+    /// Whether at least a fifth of the slots are padding (stages whose grid is not a multiple of
+    /// the window: at 256×336 the 16×21 grid has 441 slots for 336 tokens, the 8×11 one 196
+    /// for 88). There the window's linear layers run on the tokens alone, and the padded
+    /// slots, whose input is exactly zero, take the layer's bias; elsewhere the extra pass
+    /// over the rows costs more than the skipped products.
+    pub fn mostly_padded(&self) -> bool {
+        5 * self.slots() >= 6 * self.grid.tokens()
+    }
+
+    /// `out[b, slot] = rows[b, token(slot)]`, or `fill` for a padded slot; rows `width` wide.
+    pub fn gather(&self, rows: &[f32], batch: usize, width: usize, fill: &[f32], out: &mut [f32]) {
+        let n = self.grid.tokens();
+        let slots = self.slots();
+        assert_eq!(fill.len(), width, "padding row");
+        out[..batch * slots * width]
+            .par_chunks_mut(width * 16)
+            .enumerate()
+            .for_each(|(chunk, dst)| {
+                for (i, row) in dst.chunks_mut(width).enumerate() {
+                    let s = chunk * 16 + i;
+                    let (b, slot) = (s / slots, s % slots);
+                    match self.partition[slot] {
+                        PAD => row.copy_from_slice(fill),
+                        t => {
+                            let src = (b * n + t as usize) * width;
+                            row.copy_from_slice(&rows[src..src + width]);
+                        }
+                    }
+                }
+            });
+    }
+
+    /// `out[b, token] = win[b, slot(token)]`: un-partition, un-shift and crop.
+    pub fn scatter(&self, win: &[f32], batch: usize, c: usize, out: &mut [f32]) {
+        let n = self.grid.tokens();
+        let slots = self.slots();
+        out[..batch * n * c]
+            .par_chunks_mut(c * 64)
+            .enumerate()
+            .for_each(|(chunk, rows)| {
+                for (i, row) in rows.chunks_mut(c).enumerate() {
+                    let t = chunk * 64 + i;
+                    let (b, tok) = (t / n, t % n);
+                    let src = (b * slots + self.reverse[tok] as usize) * c;
+                    row.copy_from_slice(&win[src..src + c]);
+                }
+            });
+    }
+
     /// `x[b, token] += win[b, slot(token)]`: un-partition, un-shift, crop and the residual add.
     pub fn scatter_add(&self, win: &[f32], batch: usize, c: usize, x: &mut [f32]) {
         let n = self.grid.tokens();
@@ -690,6 +739,31 @@ fn attention_impl(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn token_rows_go_into_the_windows_and_back() {
+        // 5×9 in 7×7 windows, shifted by 3: 98 slots for 45 tokens.
+        let win = CpuWindows::new(Grid { h: 5, w: 9 }, 7, 3);
+        assert!(win.mostly_padded());
+        // Swin-T at 256×336: the first stage (64×84 in 70×84) is not, the third (16×21) is.
+        assert!(!CpuWindows::new(Grid { h: 64, w: 84 }, 7, 3).mostly_padded());
+        assert!(CpuWindows::new(Grid { h: 16, w: 21 }, 7, 0).mostly_padded());
+        let (batch, width) = (2, 3);
+        let n = win.grid.tokens();
+        let rows: Vec<f32> = (0..batch * n * width).map(|i| i as f32).collect();
+        let fill = [-1.0, -2.0, -3.0];
+        let mut slots = vec![0.0; batch * win.slots() * width];
+        win.gather(&rows, batch, width, &fill, &mut slots);
+        let padded = slots.chunks(width).filter(|r| *r == fill).count();
+        assert_eq!(padded, batch * (win.slots() - n));
+        let mut back = vec![0.0; rows.len()];
+        win.scatter(&slots, batch, width, &mut back);
+        assert_eq!(back, rows);
+        // The gather is the window partition of the token rows: what `scatter_add` undoes.
+        let mut added = vec![0.0; rows.len()];
+        win.scatter_add(&slots, batch, width, &mut added);
+        assert_eq!(added, rows);
+    }
 
     #[test]
     fn every_d32_kernel_matches_the_generic_one() {

@@ -977,6 +977,11 @@ impl Linear {
         );
     }
 
+    /// The layer's output for an input of zeros: its bias, or zeros without one.
+    pub fn bias_or_zero(&self) -> Vec<f32> {
+        self.bias.clone().unwrap_or_else(|| vec![0.0; self.d_out])
+    }
+
     /// Adds the bias to every row of `y` (row stride `rsy`).
     pub fn add_bias(&self, y: &mut [f32], rows: usize, rsy: usize) {
         if let Some(bias) = &self.bias {

@@ -471,11 +471,24 @@ impl CpuNetwork {
     fn swin_block(&self, blk: &Block, batch: usize, win: &CpuWindows, ws: &mut Workspace) {
         let c = blk.dim;
         let s = batch * win.slots();
-        let t = buf(&mut ws.t, s * c);
-        win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
-        let qkv = buf(&mut ws.qkv, s * 3 * c);
-        blk.qkv.forward(t, s, c, qkv);
-        blk.qkv.add_bias(qkv, s, 3 * c);
+        if win.mostly_padded() {
+            // On the tokens, then into the windows (see `CpuWindows::mostly_padded`).
+            let n = batch * win.grid.tokens();
+            let t = buf(&mut ws.t, n * c);
+            let ln = &blk.norm1;
+            layer_norm_parallel(&ws.x, t, n, c, &ln.gamma, &ln.beta, ln.eps);
+            let rows = buf(&mut ws.hid, n * 3 * c);
+            blk.qkv.forward(t, n, c, rows);
+            blk.qkv.add_bias(rows, n, 3 * c);
+            let fill = blk.qkv.bias_or_zero();
+            win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
+        } else {
+            let t = buf(&mut ws.t, s * c);
+            win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
+            let qkv = buf(&mut ws.qkv, s * 3 * c);
+            blk.qkv.forward(t, s, c, qkv);
+            blk.qkv.add_bias(qkv, s, 3 * c);
+        }
         self.attend_and_project(blk, batch, win, ws);
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
     }
@@ -492,15 +505,39 @@ impl CpuNetwork {
         let c = blk.dim;
         let s = batch * win.slots();
         let (kv, norm_kv) = blk.cross.as_ref().expect("CASC block");
-        let t = buf(&mut ws.t, s * c);
-        win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
-        let tk = buf(&mut ws.t2, s * c);
-        win.gather_norm(&ws.outs[scale], batch, c, norm_kv, tk);
-        let qkv = buf(&mut ws.qkv, s * 3 * c);
-        blk.qkv.forward_to(t, s, c, qkv, 3 * c, false);
-        blk.qkv.add_bias(qkv, s, 3 * c);
-        kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, false);
-        kv.add_bias(&mut qkv[c..], s, 3 * c);
+        if win.mostly_padded() {
+            let n = batch * win.grid.tokens();
+            let (ln_q, t) = (&blk.norm1, buf(&mut ws.t, n * c));
+            layer_norm_parallel(&ws.x, t, n, c, &ln_q.gamma, &ln_q.beta, ln_q.eps);
+            let tk = buf(&mut ws.t2, n * c);
+            layer_norm_parallel(
+                &ws.outs[scale],
+                tk,
+                n,
+                c,
+                &norm_kv.gamma,
+                &norm_kv.beta,
+                norm_kv.eps,
+            );
+            let rows = buf(&mut ws.hid, n * 3 * c);
+            blk.qkv.forward_to(t, n, c, rows, 3 * c, false);
+            blk.qkv.add_bias(rows, n, 3 * c);
+            kv.forward_to(tk, n, c, &mut rows[c..], 3 * c, false);
+            kv.add_bias(&mut rows[c..], n, 3 * c);
+            let mut fill = blk.qkv.bias_or_zero();
+            fill.extend(kv.bias_or_zero());
+            win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
+        } else {
+            let t = buf(&mut ws.t, s * c);
+            win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
+            let tk = buf(&mut ws.t2, s * c);
+            win.gather_norm(&ws.outs[scale], batch, c, norm_kv, tk);
+            let qkv = buf(&mut ws.qkv, s * 3 * c);
+            blk.qkv.forward_to(t, s, c, qkv, 3 * c, false);
+            blk.qkv.add_bias(qkv, s, 3 * c);
+            kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, false);
+            kv.add_bias(&mut qkv[c..], s, 3 * c);
+        }
         self.attend_and_project(blk, batch, win, ws);
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
     }
@@ -522,10 +559,20 @@ impl CpuNetwork {
             win.mask.as_deref(),
             win.windows,
         );
-        let a = buf(&mut ws.a, s * c);
-        blk.proj.forward(o, s, c, a);
-        blk.proj.add_bias(a, s, c);
-        win.scatter_add(a, batch, c, &mut ws.x);
+        if win.mostly_padded() {
+            let n = batch * win.grid.tokens();
+            let o_tokens = buf(&mut ws.a, n * c);
+            win.scatter(o, batch, c, o_tokens);
+            let a = buf(&mut ws.t, n * c);
+            blk.proj.forward(o_tokens, n, c, a);
+            blk.proj.add_bias(a, n, c);
+            add_assign_parallel(&mut ws.x[..n * c], a);
+        } else {
+            let a = buf(&mut ws.a, s * c);
+            blk.proj.forward(o, s, c, a);
+            blk.proj.add_bias(a, s, c);
+            win.scatter_add(a, batch, c, &mut ws.x);
+        }
     }
 
     /// Patch merge of `ws.x` on grid `g` (channel-major 2×2 gather fused with its LN, then the
