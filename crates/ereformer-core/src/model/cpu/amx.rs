@@ -436,18 +436,177 @@ unsafe fn block(
     );
 }
 
-/// Splits `rows ≤ 32` rows of activations (row stride `lda`), the inner columns of segments
-/// `0..segments` (`seg` columns each, from the start of `a`), into `out` as
-/// `[chunk][part][32][32]`; rows past `rows` and columns past a segment's end are zero.
+/// [`block`] for activations read in place from a split map (see [`conv3x3_rows`]): chunk `i`
+/// of the block starts `offsets[i]` bytes after `a`, its 32 rows `a_stride` bytes apart, the
+/// parts hi/mid/lo of a row at +0/+64/+128.
+///
+/// # Safety
+/// As for [`block`]; `offsets` holds `chunks` entries and every row read is inside the map.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn block_strided(
+    a: *const u16,
+    offsets: *const usize,
+    a_stride: usize,
+    b0: *const u16,
+    b1: *const u16,
+    chunks: usize,
+    c: *mut f32,
+    ldc_bytes: usize,
+) {
+    use std::arch::asm;
+    let c16 = (c as *mut u8).add(16 * ldc_bytes);
+    asm!(
+        "tilezero tmm0",
+        "tilezero tmm1",
+        "tilezero tmm2",
+        "tilezero tmm3",
+        options(nostack, nomem)
+    );
+    // The same six products in the same order as `block`; tmm4–5 hold rows 0–15 / 16–31 of
+    // an activation part, tmm6–7 a weight part of the two panels.
+    asm!(
+        "2:",
+        "mov {r}, {base}",
+        "add {r}, [{offs}]",
+        "lea {r16}, [{r} + {s16}]",
+        // lo·hi
+        "tileloadd tmm4, [{r} + {s}*1 + 128]",
+        "tileloadd tmm5, [{r16} + {s}*1 + 128]",
+        "tileloadd tmm6, [{b0} + {sb}*1]",
+        "tileloadd tmm7, [{b1} + {sb}*1]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        // hi·hi
+        "tileloadd tmm4, [{r} + {s}*1]",
+        "tileloadd tmm5, [{r16} + {s}*1]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        // mid·hi
+        "tileloadd tmm4, [{r} + {s}*1 + 64]",
+        "tileloadd tmm5, [{r16} + {s}*1 + 64]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        // mid·mid
+        "tileloadd tmm6, [{b0} + {sb}*1 + 1024]",
+        "tileloadd tmm7, [{b1} + {sb}*1 + 1024]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        // hi·mid
+        "tileloadd tmm4, [{r} + {s}*1]",
+        "tileloadd tmm5, [{r16} + {s}*1]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        // hi·lo
+        "tileloadd tmm6, [{b0} + {sb}*1 + 2048]",
+        "tileloadd tmm7, [{b1} + {sb}*1 + 2048]",
+        "tdpbf16ps tmm0, tmm4, tmm6",
+        "tdpbf16ps tmm1, tmm4, tmm7",
+        "tdpbf16ps tmm2, tmm5, tmm6",
+        "tdpbf16ps tmm3, tmm5, tmm7",
+        "add {offs}, 8",
+        "add {b0}, 3072",
+        "add {b1}, 3072",
+        "dec {n}",
+        "jnz 2b",
+        base = in(reg) a,
+        offs = inout(reg) offsets => _,
+        b0 = inout(reg) b0 => _,
+        b1 = inout(reg) b1 => _,
+        n = inout(reg) chunks => _,
+        s = in(reg) a_stride,
+        s16 = in(reg) 16 * a_stride,
+        sb = in(reg) 64usize,
+        r = out(reg) _,
+        r16 = out(reg) _,
+        options(nostack, readonly),
+    );
+    asm!(
+        "tilestored [{c} + {s}*1], tmm0",
+        "tilestored [{c} + {s}*1 + 64], tmm1",
+        "tilestored [{d} + {s}*1], tmm2",
+        "tilestored [{d} + {s}*1 + 64], tmm3",
+        c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
+        options(nostack),
+    );
+}
+
+/// The three bf16 parts (`hi`, `mid`, `lo`, each 32 packed values in order) of the 32 f32 in
+/// `x0` (the first 16) and `x1`.
 ///
 /// `VCVTNE2PS2BF16` (AVX512-BF16) rounds 32 values to the nearest bf16, ties to even, and packs
 /// them in one instruction: 1.2× faster than rounding with integer arithmetic, and a 4–5 %
-/// shorter Swin-T step. (It reads subnormal inputs as zero; the split of a normal value is
-/// exact as before.)
+/// shorter Swin-T step. It reads subnormal inputs as zero; the split of a normal value is
+/// exact.
 ///
 /// # Safety
-/// The CPU has AVX-512F, AVX-512BW and AVX512-BF16; `a` holds `rows` rows of `segments · seg` columns at stride `lda`;
-/// `out` holds `3 · chunks · 1024` values.
+/// The CPU has AVX-512F, AVX-512BW and AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+#[inline]
+unsafe fn split32(
+    x0: std::arch::x86_64::__m512,
+    x1: std::arch::x86_64::__m512,
+) -> [std::arch::x86_64::__m512i; 3] {
+    use std::arch::x86_64::*;
+    // 32 values → their nearest bf16 (packed) and those bf16 widened back to f32.
+    let round = |x0: __m512, x1: __m512| {
+        let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(x1, x0));
+        let widen =
+            |h: __m256i| _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h)));
+        (
+            packed,
+            widen(_mm512_castsi512_si256(packed)),
+            widen(_mm512_extracti64x4_epi64::<1>(packed)),
+        )
+    };
+    let (hi, h0, h1) = round(x0, x1);
+    let (r0, r1) = (_mm512_sub_ps(x0, h0), _mm512_sub_ps(x1, h1));
+    let (mid, m0, m1) = round(r0, r1);
+    let (lo, _, _) = round(_mm512_sub_ps(r0, m0), _mm512_sub_ps(r1, m1));
+    [hi, mid, lo]
+}
+
+/// Masked loads of the `width ≤ 32` values at `src` as two vectors (zeros past `width`).
+///
+/// # Safety
+/// The CPU has AVX-512F; `src` holds `width` values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn load32(
+    src: *const f32,
+    width: usize,
+) -> (std::arch::x86_64::__m512, std::arch::x86_64::__m512) {
+    use std::arch::x86_64::*;
+    let mask = |h: usize| {
+        let cols = 16usize.min(width.saturating_sub(h * 16));
+        ((1u32 << cols) - 1) as u16
+    };
+    (
+        _mm512_maskz_loadu_ps(mask(0), src),
+        _mm512_maskz_loadu_ps(mask(1), src.wrapping_add(16)),
+    )
+}
+
+/// Splits `rows ≤ 32` rows of activations (row stride `lda`), the inner columns of segments
+/// `0..segments` (`seg` columns each, from the start of `a`), into `out` as
+/// `[chunk][part][32][32]` ([`split32`]); rows past `rows` and columns past a segment's end
+/// are zero.
+///
+/// # Safety
+/// The CPU has AVX-512F, AVX-512BW and AVX512-BF16; `a` holds `rows` rows of
+/// `segments · seg` columns at stride `lda`; `out` holds `3 · chunks · 1024` values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
 #[allow(clippy::too_many_arguments)]
@@ -465,45 +624,18 @@ unsafe fn pack_activations(
     let part = ROWS * CHUNK;
     assert!(out.len() >= 3 * chunks * part);
     assert!(rows <= ROWS && (rows == 0 || (rows - 1) * lda + segments * seg <= a.len()));
-    // 32 values → their nearest bf16 (packed, in order) and those bf16 widened back to f32.
-    let round = |x0: __m512, x1: __m512| {
-        let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(x1, x0));
-        let widen =
-            |h: __m256i| _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h)));
-        (
-            packed,
-            widen(_mm512_castsi512_si256(packed)),
-            widen(_mm512_extracti64x4_epi64::<1>(packed)),
-        )
-    };
     let dst = out.as_mut_ptr();
     for ch in 0..chunks {
         let (s, j) = (ch / seg_chunks, ch % seg_chunks);
         let col0 = s * seg + j * CHUNK;
         let width = CHUNK.min(seg - j * CHUNK);
-        let mask = |h: usize| {
-            let cols = 16usize.min(width.saturating_sub(h * 16));
-            ((1u32 << cols) - 1) as u16
-        };
-        let (m0, m1) = (mask(0), mask(1));
         for r in 0..ROWS {
-            let (x0, x1) = if r < rows {
-                let src = a.as_ptr().add(r * lda + col0);
-                (
-                    _mm512_maskz_loadu_ps(m0, src),
-                    _mm512_maskz_loadu_ps(m1, src.wrapping_add(16)),
-                )
-            } else {
-                (_mm512_setzero_ps(), _mm512_setzero_ps())
-            };
-            let (hi, h0, h1) = round(x0, x1);
-            let (r0, r1) = (_mm512_sub_ps(x0, h0), _mm512_sub_ps(x1, h1));
-            let (mid, m0f, m1f) = round(r0, r1);
-            let (lo, _, _) = round(_mm512_sub_ps(r0, m0f), _mm512_sub_ps(r1, m1f));
+            let width = if r < rows { width } else { 0 };
+            let (x0, x1) = load32(a.as_ptr().wrapping_add(r * lda + col0), width);
             let at = ch * 3 * part + r * CHUNK;
-            _mm512_storeu_si512(dst.add(at) as *mut _, hi);
-            _mm512_storeu_si512(dst.add(part + at) as *mut _, mid);
-            _mm512_storeu_si512(dst.add(2 * part + at) as *mut _, lo);
+            for (q, v) in split32(x0, x1).into_iter().enumerate() {
+                _mm512_storeu_si512(dst.add(q * part + at) as *mut _, v);
+            }
         }
     }
 }
@@ -536,6 +668,70 @@ unsafe fn prefetch_block(
         let row = c.wrapping_add(r * ldc) as *const i8;
         _mm_prefetch::<_MM_HINT_T0>(row);
         _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(64));
+    }
+}
+
+/// `C[rows ≤ 32, pairs] (+)= A·B` for the panel pairs `pairs` of `tp`, `kernel(b0, b1, c,
+/// ldc_bytes, accumulate)` multiplying the block's activations by the pair's panels from
+/// chunk `first_chunk` on; `prefetch_a` is where the activations start, `c` C's first row of
+/// the block (row stride `ldc`, `tp.n` columns). Full 32 × 32 tiles are written in place,
+/// edge ones through a scratch tile.
+///
+/// # Safety
+/// The tile configuration is loaded; `kernel` reads only what the block's activations and
+/// the pair's panels hold; `c` covers `rows` rows of `tp.n` columns at stride `ldc`.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn multiply_rows(
+    kernel: impl Fn(*const u16, *const u16, *mut f32, usize, bool),
+    prefetch_a: *const u16,
+    tp: &TilePanels,
+    first_chunk: usize,
+    pairs: std::ops::Range<usize>,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    accumulate: bool,
+) {
+    let n = tp.n;
+    let mut edge = EdgeTile([0.0; ROWS * 32]);
+    for pair in pairs {
+        let col0 = pair * 32;
+        let cols = 32.min(n - col0);
+        let b0 = tp
+            .data
+            .as_ptr()
+            .add((2 * pair * tp.chunks + first_chunk) * 3 * TILE);
+        let b1 = b0.add(tp.chunks * 3 * TILE);
+        let ct = c.add(col0);
+        // The block's C rows, and the next block's first chunk, into L1 while this one
+        // computes (its first tile loads would stall otherwise).
+        prefetch_block(
+            prefetch_a,
+            b0.add(2 * tp.chunks * 3 * TILE),
+            b1.add(2 * tp.chunks * 3 * TILE),
+            ct,
+            ldc,
+            rows,
+        );
+        if rows == ROWS && cols == 32 {
+            kernel(b0, b1, ct, ldc * 4, accumulate);
+        } else {
+            if accumulate {
+                for r in 0..rows {
+                    std::ptr::copy_nonoverlapping(
+                        ct.add(r * ldc),
+                        edge.0.as_mut_ptr().add(r * 32),
+                        cols,
+                    );
+                }
+            }
+            let e = edge.0.as_mut_ptr();
+            kernel(b0, b1, e, 128, accumulate);
+            for r in 0..rows {
+                std::ptr::copy_nonoverlapping(e.add(r * 32), ct.add(r * ldc), cols);
+            }
+        }
     }
 }
 
@@ -601,7 +797,7 @@ pub fn gemm_rows(
                 if packed.len() < a_len {
                     packed.resize(a_len, 0);
                 }
-                let mut edge = EdgeTile([0.0; ROWS * 32]);
+                let ct = cptr.get().wrapping_add(r0 * ldc);
                 // SAFETY: `available()` implies AVX-512F/BW and AVX512-BF16 (checked by `detect`) and
                 // the tile permission; `a` holds the rows (asserted above), `packed` the
                 // parts; the B offsets stay inside `tp.data` (a panel holds `tp.chunks`
@@ -619,44 +815,10 @@ pub fn gemm_rows(
                         &mut packed,
                     );
                     configure();
-                    for pair in group {
-                        let col0 = pair * 32;
-                        let cols = 32.min(n - col0);
-                        let b0 = tp
-                            .data
-                            .as_ptr()
-                            .add((2 * pair * tp.chunks + first_chunk) * 3 * TILE);
-                        let b1 = b0.add(tp.chunks * 3 * TILE);
-                        let ct = cptr.get().add(r0 * ldc + col0);
-                        // The block's C rows, and the next block's first chunk, into L1 while
-                        // this one computes (its first tile loads would stall otherwise).
-                        prefetch_block(
-                            packed.as_ptr(),
-                            b0.add(2 * tp.chunks * 3 * TILE),
-                            b1.add(2 * tp.chunks * 3 * TILE),
-                            ct,
-                            ldc,
-                            rows,
-                        );
-                        if rows == ROWS && cols == 32 {
-                            block(packed.as_ptr(), b0, b1, chunks, ct, ldc * 4, accumulate);
-                        } else {
-                            if accumulate {
-                                for r in 0..rows {
-                                    std::ptr::copy_nonoverlapping(
-                                        ct.add(r * ldc),
-                                        edge.0.as_mut_ptr().add(r * 32),
-                                        cols,
-                                    );
-                                }
-                            }
-                            let e = edge.0.as_mut_ptr();
-                            block(packed.as_ptr(), b0, b1, chunks, e, 128, accumulate);
-                            for r in 0..rows {
-                                std::ptr::copy_nonoverlapping(e.add(r * 32), ct.add(r * ldc), cols);
-                            }
-                        }
-                    }
+                    let a = packed.as_ptr();
+                    let kernel =
+                        |b0, b1, c, ldc_bytes, load| block(a, b0, b1, chunks, c, ldc_bytes, load);
+                    multiply_rows(kernel, a, tp, first_chunk, group, ct, ldc, rows, accumulate);
                     release();
                 }
             });
@@ -665,6 +827,134 @@ pub fn gemm_rows(
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("AMX is x86-64 only");
+}
+
+thread_local! {
+    /// Each thread's split copy of the input pixels of one convolution task.
+    static MAP: RefCell<Vec<u16>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A 3×3 convolution for the output pixels `j0..j0 + rows` of a bordered channel-last map
+/// `inp` (`[pixels, cin]`, padded width `wp`, its zero border in place, as the head keeps
+/// them): `C[j] = Σ_t inp[j + off_t] · W_t` with `off_t = (t / 3)·wp + t % 3`, `tp` packed
+/// from the `[9·cin, n]` stack of the taps in segments of `cin`; `c` receives `rows` rows of
+/// `tp.n`. Runs on the calling thread (one task of the caller's tiling).
+///
+/// The input pixels are split into bf16 parts once per task (`[pixel][chunk][part][32]`), and
+/// the kernel reads its tiles straight from that map, 32 consecutive pixels a row apart, at
+/// each tap's offset: no pixel is split nine times and nothing is copied.
+///
+/// # Panics
+/// When [`available`] is false, `tp` is not such a stack, or a view is out of range.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_rows(
+    inp: &[f32],
+    cin: usize,
+    wp: usize,
+    j0: usize,
+    rows: usize,
+    tp: &TilePanels,
+    c: &mut [f32],
+) {
+    assert!(
+        available(),
+        "the AMX path needs AMX-BF16 and the OS's tile permission"
+    );
+    assert!(
+        tp.seg == cin && tp.k == 9 * cin,
+        "a 3×3 convolution over {cin} channels needs {} rows in segments of {cin}, not {} in {}",
+        9 * cin,
+        tp.k,
+        tp.seg
+    );
+    let n = tp.n;
+    if rows == 0 || n == 0 {
+        return;
+    }
+    assert!(c.len() >= rows * n, "C view out of bounds");
+    // The last output pixel reads up to two rows and two columns further.
+    let pixels = rows + 2 * wp + 2;
+    assert!(
+        (j0 + pixels) * cin <= inp.len(),
+        "bordered input out of bounds"
+    );
+    #[cfg(target_arch = "x86_64")]
+    MAP.with(|map| {
+        let seg_chunks = tp.seg_chunks;
+        let stride = seg_chunks * 3 * CHUNK; // u16 per pixel
+        let mut map = map.borrow_mut();
+        // One block past the last pixel stays zero: the last block's rows past `rows` read it.
+        let len = (pixels + ROWS) * stride;
+        if map.len() < len {
+            map.resize(len, 0);
+        }
+        map[pixels * stride..len].fill(0);
+        // Byte offset of each chunk (tap t, channels q·32..) from a block's first pixel.
+        let offsets: Vec<usize> = (0..9)
+            .flat_map(|t| (0..seg_chunks).map(move |q| ((t / 3) * wp + t % 3, q)))
+            .map(|(off, q)| (off * stride + q * 3 * CHUNK) * 2)
+            .collect();
+        // SAFETY: `available()` implies AVX-512F/BW, AVX512-BF16 and the tile permission;
+        // the map holds `pixels + 32` split pixels (the input range is asserted above), and a
+        // block at `r0 < rows` reads pixels below `r0 + 32 + 2·wp + 2 ≤ pixels + 32`; `c`
+        // holds `rows` rows of `n`.
+        unsafe {
+            split_pixels(
+                &inp[j0 * cin..(j0 + pixels) * cin],
+                cin,
+                seg_chunks,
+                &mut map,
+            );
+            configure();
+            for r0 in (0..rows).step_by(ROWS) {
+                let nr = ROWS.min(rows - r0);
+                let a = map.as_ptr().add(r0 * stride);
+                let kernel = |b0, b1, c, ldc_bytes, _| {
+                    block_strided(
+                        a,
+                        offsets.as_ptr(),
+                        stride * 2,
+                        b0,
+                        b1,
+                        tp.chunks,
+                        c,
+                        ldc_bytes,
+                    )
+                };
+                let ct = c.as_mut_ptr().add(r0 * n);
+                multiply_rows(kernel, a, tp, 0, 0..tp.panels / 2, ct, n, nr, false);
+            }
+            release();
+        }
+    });
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("AMX is x86-64 only");
+}
+
+/// Splits pixels of `cin` values into `out` as `[pixel][chunk][part][32]` (`seg_chunks`
+/// chunks of 32 channels, those past `cin` zero).
+///
+/// # Safety
+/// The CPU has AVX-512F/BW and AVX512-BF16; `out` holds `seg_chunks · 96` values per pixel of
+/// `src`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn split_pixels(src: &[f32], cin: usize, seg_chunks: usize, out: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let pixels = src.len() / cin;
+    let stride = seg_chunks * 3 * CHUNK;
+    assert!(out.len() >= pixels * stride && cin <= seg_chunks * CHUNK);
+    let dst = out.as_mut_ptr();
+    for px in 0..pixels {
+        for q in 0..seg_chunks {
+            let width = CHUNK.min(cin.saturating_sub(q * CHUNK));
+            let (x0, x1) = load32(src.as_ptr().add(px * cin + q * CHUNK), width);
+            let at = px * stride + q * 3 * CHUNK;
+            for (part, v) in split32(x0, x1).into_iter().enumerate() {
+                _mm512_storeu_si512(dst.add(at + part * CHUNK) as *mut _, v);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -708,6 +998,54 @@ mod tests {
 
     /// Against an f64 product: no worse than 2⁻²² of Σ|a||b| per element (a sequential f32
     /// loop's bound is about k·2⁻²⁴ of it).
+    #[test]
+    fn tile_convolution_matches_f64() {
+        if !available() {
+            eprintln!("skipped: this CPU or OS offers no AMX-BF16 (the AVX-512 path runs instead)");
+            return;
+        }
+        // Channels below, at and across a chunk; outputs below and across a panel pair; output
+        // ranges that start inside the map and end on a partial block.
+        for (cin, n, h, w, j0, rows) in [
+            (96, 32, 9, 11, 0, 9 * 13),
+            (40, 36, 5, 30, 32, 60),
+            (6, 96, 4, 7, 0, 4 * 9),
+            (64, 8, 3, 3, 5, 1),
+        ] {
+            let wp = w + 2;
+            // A bordered map as the head keeps it: zero rows above and below, zero columns.
+            let mut inp = pseudo_random((h + 3) * wp * cin, 5);
+            for (px, v) in inp.chunks_mut(cin).enumerate() {
+                let (y, x) = (px / wp, px % wp);
+                if y == 0 || y > h || x == 0 || x > w {
+                    v.fill(0.0);
+                }
+            }
+            let taps = pseudo_random(9 * cin * n, 6);
+            let tp = TilePanels::new(&taps, 9 * cin, n, cin);
+            let mut got = vec![f32::NAN; rows * n];
+            conv3x3_rows(&inp, cin, wp, j0, rows, &tp, &mut got);
+            for r in 0..rows {
+                for j in 0..n {
+                    let (mut want, mut size) = (0f64, 0f64);
+                    for t in 0..9 {
+                        let px = j0 + r + (t / 3) * wp + t % 3;
+                        for ci in 0..cin {
+                            let p = inp[px * cin + ci] as f64 * taps[(t * cin + ci) * n + j] as f64;
+                            want += p;
+                            size += p.abs();
+                        }
+                    }
+                    let err = (got[r * n + j] as f64 - want).abs();
+                    assert!(
+                        err <= size * 2f64.powi(-22) + 1e-30,
+                        "conv {cin}→{n} at ({r}, {j}): {err} of {size}"
+                    );
+                }
+            }
+        }
+    }
+
     fn check(m: usize, k: usize, n: usize, seg: usize, from: usize, len: usize, accumulate: bool) {
         let a = pseudo_random(m * k, 2);
         let b = pseudo_random(k * n, 3);

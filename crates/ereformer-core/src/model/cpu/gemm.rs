@@ -321,6 +321,30 @@ impl PackedB {
         self.n
     }
 
+    /// Packs the stacked taps `[k·k·cin, cout]` of a convolution: on the tile unit (in
+    /// segments of `cin`, one per tap) whenever [`isa`] is [`Isa::Amx`], whatever the width:
+    /// each input pixel is split once for all nine taps ([`super::amx::conv3x3_rows`]), so
+    /// even the head's 32 output channels repay it. Else as [`PackedB::new`].
+    pub fn for_convolution(w: &[f32], k: usize, n: usize, cin: usize) -> Self {
+        if isa() == Isa::Amx && cin > 0 && k % cin == 0 {
+            Self {
+                store: Store::Tiles(super::amx::TilePanels::new(w, k, n, cin)),
+                k,
+                n,
+            }
+        } else {
+            Self::new(w, k, n)
+        }
+    }
+
+    /// The tile unit's packing, when the products run there.
+    pub fn tiles(&self) -> Option<&super::amx::TilePanels> {
+        match &self.store {
+            Store::Tiles(tp) => Some(tp),
+            Store::Panels(_) => None,
+        }
+    }
+
     /// Whether the products run on the tile unit.
     pub fn on_tiles(&self) -> bool {
         matches!(self.store, Store::Tiles(_))

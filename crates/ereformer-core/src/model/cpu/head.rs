@@ -71,6 +71,36 @@ dispatch! {
     }
 }
 
+dispatch! {
+    /// The head's last layers on a tile of pixels (`hidden` values each, `b1` still to add):
+    /// ReLU, the 1×1 convolution to one channel (`w2`, `b2`) and the sigmoid; the depth lands
+    /// in each pixel's first value. The dot product keeps sixteen partial sums (channel
+    /// `k` in lane `k % 16`) so that it stays in one vector register.
+    pub fn relu_project_sigmoid(tile: &mut [f32], hidden: usize, b1: &[f32], w2: &[f32], b2: f32) {
+        let full = hidden / 16 * 16;
+        for px in tile.chunks_exact_mut(hidden) {
+            let mut lanes = [0f32; 16];
+            for k0 in (0..full).step_by(16) {
+                let (v, b, w) = (&px[k0..k0 + 16], &b1[k0..k0 + 16], &w2[k0..k0 + 16]);
+                for l in 0..16 {
+                    lanes[l] += (v[l] + b[l]).max(0.0) * w[l];
+                }
+            }
+            for k in full..hidden {
+                lanes[k - full] += (px[k] + b1[k]).max(0.0) * w2[k];
+            }
+            let mut width = 16;
+            while width > 1 {
+                width /= 2;
+                for l in 0..width {
+                    lanes[l] += lanes[l + width];
+                }
+            }
+            px[0] = super::kernels::sigmoid(b2 + lanes[0]);
+        }
+    }
+}
+
 /// Column pass: `inp [h, wp, ch]` (valid columns `0..w_in`) → `out [h, w_out, ch]`.
 pub fn resize_cols(
     inp: &[f32],
@@ -149,6 +179,11 @@ pub fn conv3x3_tiled(
         .for_each(|(ti, tile)| {
             let rows = tile.len() / cout;
             let j0 = ti * tile_rows * wp;
+            if let Some(tp) = conv.packed.tiles() {
+                super::amx::conv3x3_rows(inp, cin, wp, j0, rows, tp, tile);
+                epilogue(tile);
+                return;
+            }
             for t in 0..9 {
                 let (ky, kx) = (t / 3, t % 3);
                 let off = (j0 + ky * wp + kx) * cin;

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use super::attention::{window_attention, CpuWindows, LnParams};
 use super::gemm::{gemm_serial, Mat};
-use super::head::{conv3x3_tiled, resize_cols, resize_rows, Taps};
+use super::head::{conv3x3_tiled, relu_project_sigmoid, resize_cols, resize_rows, Taps};
 use super::kernels::{
     add_assign_parallel, add_row_parallel, bias_gelu_parallel, gate_update_row,
     layer_norm_parallel, layer_norm_row, phi_inplace,
@@ -846,13 +846,7 @@ impl CpuNetwork {
             let (w2, b2) = (&self.p.conv2.0, self.p.conv2.1);
             let b1 = &conv1.bias;
             conv3x3_tiled(pad1, hh, wp1, conv1, out1, 8, |tile| {
-                for px in tile.chunks_mut(hidden) {
-                    let mut acc = b2;
-                    for ((&v, &bb), &wv) in px.iter().zip(b1).zip(w2) {
-                        acc += (v + bb).max(0.0) * wv;
-                    }
-                    px[0] = super::kernels::sigmoid(acc);
-                }
+                relu_project_sigmoid(tile, hidden, b1, w2, b2)
             });
             let dst = &mut depth[b * hh * ww..(b + 1) * hh * ww];
             for r in 0..hh {

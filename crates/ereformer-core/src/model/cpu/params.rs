@@ -82,7 +82,13 @@ pub fn conv_taps(conv: &Conv2d) -> ConvTaps {
         .map(param)
         .unwrap_or_else(|| vec![0.0; cout]);
     ConvTaps {
-        packed: PackedB::new(&taps, kh * kw * cin, cout),
+        // 3×3 kernels run as nine shifted products (`head::conv3x3_tiled`), on the tile unit
+        // where there is one.
+        packed: if kh == 3 {
+            PackedB::for_convolution(&taps, kh * kw * cin, cout, cin)
+        } else {
+            PackedB::new(&taps, kh * kw * cin, cout)
+        },
         taps,
         bias,
         cin,
