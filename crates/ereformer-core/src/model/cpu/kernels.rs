@@ -126,7 +126,13 @@ pub fn erf(x: f32) -> f32 {
     q = q * x2 + -1.682_827e-3;
     q = q * x2 + -7.373_329_4e-3;
     q = q * x2 + -1.426_474e-2;
-    p / q
+    // At the clamp erf is ±1 to f32 precision, and the quotient is an ulp or two inside; the
+    // GELU of a large negative input is then exactly 0 rather than about −6e-8·|x|.
+    if x2 >= 16.0 {
+        1.0f32.copysign(x)
+    } else {
+        (p / q).clamp(-1.0, 1.0)
+    }
 }
 
 #[inline(always)]
@@ -317,6 +323,50 @@ mod tests {
         }
         assert!(worst < 1e-6, "erf error {worst}");
         assert!((erf(10.0) - 1.0).abs() < 1e-6 && (erf(-10.0) + 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_gelu_row_matches_an_f64_gelu() {
+        // At the level this CPU runs (`EREFORMER_CPU_ISA` picks another).
+        let x: Vec<f32> = (0..40_001).map(|i| (i as f32 - 20_000.0) * 5e-4).collect();
+        let bias: Vec<f32> = (0..x.len())
+            .map(|i| ((i % 7) as f32 - 3.0) * 0.25)
+            .collect();
+        let mut y = x.clone();
+        bias_gelu_row(&mut y, &bias);
+        for ((&a, &bb), &got) in x.iter().zip(&bias).zip(&y) {
+            let v = (a + bb) as f64;
+            let z = v / std::f64::consts::SQRT_2;
+            // `erf64` holds to |x| ≤ 3; beyond, the asymptotic series of erfc (its next term
+            // is below 1e-3 of the sum there).
+            let erf = if z.abs() <= 3.0 {
+                erf64(z)
+            } else {
+                let (x2, mut term, mut sum) = (z * z, 1.0, 1.0);
+                for k in 1..5 {
+                    term *= -((2 * k - 1) as f64) / (2.0 * x2);
+                    sum += term;
+                }
+                let erfc = (-x2).exp() / (z.abs() * std::f64::consts::PI.sqrt()) * sum;
+                z.signum() * (1.0 - erfc)
+            };
+            let want = 0.5 * v * (1.0 + erf);
+            let err = (got as f64 - want).abs();
+            // erf is within about 1e-7 of the truth near ±1 (see `erf_is_accurate`).
+            assert!(
+                err <= 3e-7 * v.abs().max(1.0),
+                "GELU({v}): {got} against {want}"
+            );
+        }
+        let mut far = [-50.0f32, 50.0];
+        bias_gelu_row(&mut far, &[0.0, 0.0]);
+        assert_eq!(far, [0.0, 50.0]);
+        // Row lengths that are not multiples of 16.
+        for len in [1, 15, 17, 33] {
+            let mut row = vec![0.5f32; len];
+            bias_gelu_row(&mut row, &vec![0.0; len]);
+            assert!(row.iter().all(|&g| (g - gelu(0.5)).abs() < 1e-7));
+        }
     }
 
     #[test]
