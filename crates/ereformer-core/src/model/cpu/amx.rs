@@ -255,6 +255,54 @@ unsafe fn release() {
     std::arch::asm!("tilerelease", options(nostack, nomem));
 }
 
+/// Starts a 32 × 32 block of C in tmm0–3 (rows 0–15 | 16–31 × columns 0–15 | 16–31): loaded
+/// from `c` (row stride `ldc_bytes`) when `load`, else zero.
+///
+/// # Safety
+/// The tile configuration is loaded; with `load`, `c` covers the block.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn start_accumulators(c: *mut f32, ldc_bytes: usize, load: bool) {
+    use std::arch::asm;
+    if load {
+        let c16 = (c as *mut u8).add(16 * ldc_bytes);
+        asm!(
+            "tileloadd tmm0, [{c} + {s}*1]",
+            "tileloadd tmm1, [{c} + {s}*1 + 64]",
+            "tileloadd tmm2, [{d} + {s}*1]",
+            "tileloadd tmm3, [{d} + {s}*1 + 64]",
+            c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
+            options(nostack, readonly),
+        );
+    } else {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+    }
+}
+
+/// Stores tmm0–3 as the 32 × 32 block of C at `c` (row stride `ldc_bytes`).
+///
+/// # Safety
+/// The tile configuration is loaded; `c` covers the block.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn store_accumulators(c: *mut f32, ldc_bytes: usize) {
+    let c16 = (c as *mut u8).add(16 * ldc_bytes);
+    std::arch::asm!(
+        "tilestored [{c} + {s}*1], tmm0",
+        "tilestored [{c} + {s}*1 + 64], tmm1",
+        "tilestored [{d} + {s}*1], tmm2",
+        "tilestored [{d} + {s}*1 + 64], tmm3",
+        c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
+        options(nostack),
+    );
+}
+
 /// `C[32, 32] (+)= A·B` over `chunks` chunks, all six products: `a` the task's packed
 /// activations at its first chunk, `b0`/`b1` the two panels' tiles at the first chunk, `c`
 /// with a row stride of `ldc_bytes`; `load` adds to what `c` holds.
@@ -273,25 +321,7 @@ unsafe fn block(
     load: bool,
 ) {
     use std::arch::asm;
-    let c16 = (c as *mut u8).add(16 * ldc_bytes);
-    if load {
-        asm!(
-            "tileloadd tmm0, [{c} + {s}*1]",
-            "tileloadd tmm1, [{c} + {s}*1 + 64]",
-            "tileloadd tmm2, [{d} + {s}*1]",
-            "tileloadd tmm3, [{d} + {s}*1 + 64]",
-            c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
-            options(nostack, readonly),
-        );
-    } else {
-        asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack, nomem)
-        );
-    }
+    start_accumulators(c, ldc_bytes, load);
     // Per chunk (bytes): activations hi/mid/lo at +0/+2048/+4096, their rows 16–31 1024
     // further; weights hi/mid/lo at +0/+1024/+2048 of each panel. tmm4–5 hold an activation
     // part, tmm6–7 a weight part. The next chunk's weights are fetched into L1 meanwhile: the
@@ -426,14 +456,7 @@ unsafe fn block(
         s = in(reg) 64usize,
         options(nostack, readonly),
     );
-    asm!(
-        "tilestored [{c} + {s}*1], tmm0",
-        "tilestored [{c} + {s}*1 + 64], tmm1",
-        "tilestored [{d} + {s}*1], tmm2",
-        "tilestored [{d} + {s}*1 + 64], tmm3",
-        c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
-        options(nostack),
-    );
+    store_accumulators(c, ldc_bytes);
 }
 
 /// [`block`] for activations read in place from a split map (see [`conv3x3_rows`]): chunk `i`
@@ -455,14 +478,7 @@ unsafe fn block_strided(
     ldc_bytes: usize,
 ) {
     use std::arch::asm;
-    let c16 = (c as *mut u8).add(16 * ldc_bytes);
-    asm!(
-        "tilezero tmm0",
-        "tilezero tmm1",
-        "tilezero tmm2",
-        "tilezero tmm3",
-        options(nostack, nomem)
-    );
+    start_accumulators(c, ldc_bytes, false);
     // The same six products in the same order as `block`; tmm4–5 hold rows 0–15 / 16–31 of
     // an activation part, tmm6–7 a weight part of the two panels.
     asm!(
@@ -531,14 +547,7 @@ unsafe fn block_strided(
         r16 = out(reg) _,
         options(nostack, readonly),
     );
-    asm!(
-        "tilestored [{c} + {s}*1], tmm0",
-        "tilestored [{c} + {s}*1 + 64], tmm1",
-        "tilestored [{d} + {s}*1], tmm2",
-        "tilestored [{d} + {s}*1 + 64], tmm3",
-        c = in(reg) c, d = in(reg) c16, s = in(reg) ldc_bytes,
-        options(nostack),
-    );
+    store_accumulators(c, ldc_bytes);
 }
 
 /// The three bf16 parts (`hi`, `mid`, `lo`, each 32 packed values in order) of the 32 f32 in

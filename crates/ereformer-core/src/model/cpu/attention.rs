@@ -97,24 +97,10 @@ impl CpuWindows {
     /// `out[b, slot] = LN(x[b, token(slot)])`, or 0 for a padded slot (the zero padding comes
     /// after the norm, spec §4.2): LN fused into the window gather.
     pub fn gather_norm(&self, x: &[f32], batch: usize, c: usize, ln: &LnParams, out: &mut [f32]) {
-        let n = self.grid.tokens();
-        let slots = self.slots();
-        out[..batch * slots * c]
-            .par_chunks_mut(c * 64)
-            .enumerate()
-            .for_each(|(chunk, rows)| {
-                for (i, row) in rows.chunks_mut(c).enumerate() {
-                    let s = chunk * 64 + i;
-                    let (b, slot) = (s / slots, s % slots);
-                    match self.partition[slot] {
-                        PAD => row.fill(0.0),
-                        t => {
-                            let src = (b * n + t as usize) * c;
-                            layer_norm_row(&x[src..src + c], &ln.gamma, &ln.beta, ln.eps, row)
-                        }
-                    }
-                }
-            });
+        self.for_each_slot(x, batch, c, out, |row, src| match src {
+            Some(src) => layer_norm_row(src, &ln.gamma, &ln.beta, ln.eps, row),
+            None => row.fill(0.0),
+        });
     }
 
     /// Whether at least a fifth of the slots are padding (stages whose grid is not a multiple of
@@ -128,57 +114,73 @@ impl CpuWindows {
 
     /// `out[b, slot] = rows[b, token(slot)]`, or `fill` for a padded slot; rows `width` wide.
     pub fn gather(&self, rows: &[f32], batch: usize, width: usize, fill: &[f32], out: &mut [f32]) {
-        let n = self.grid.tokens();
-        let slots = self.slots();
         assert_eq!(fill.len(), width, "padding row");
-        out[..batch * slots * width]
-            .par_chunks_mut(width * 16)
-            .enumerate()
-            .for_each(|(chunk, dst)| {
-                for (i, row) in dst.chunks_mut(width).enumerate() {
-                    let s = chunk * 16 + i;
-                    let (b, slot) = (s / slots, s % slots);
-                    match self.partition[slot] {
-                        PAD => row.copy_from_slice(fill),
-                        t => {
-                            let src = (b * n + t as usize) * width;
-                            row.copy_from_slice(&rows[src..src + width]);
-                        }
-                    }
-                }
-            });
+        self.for_each_slot(rows, batch, width, out, |row, src| {
+            row.copy_from_slice(src.unwrap_or(fill))
+        });
     }
 
     /// `out[b, token] = win[b, slot(token)]`: un-partition, un-shift and crop.
     pub fn scatter(&self, win: &[f32], batch: usize, c: usize, out: &mut [f32]) {
-        let n = self.grid.tokens();
-        let slots = self.slots();
-        out[..batch * n * c]
-            .par_chunks_mut(c * 64)
-            .enumerate()
-            .for_each(|(chunk, rows)| {
-                for (i, row) in rows.chunks_mut(c).enumerate() {
-                    let t = chunk * 64 + i;
-                    let (b, tok) = (t / n, t % n);
-                    let src = (b * slots + self.reverse[tok] as usize) * c;
-                    row.copy_from_slice(&win[src..src + c]);
-                }
-            });
+        self.for_each_token(win, batch, c, out, |row, src| row.copy_from_slice(src));
     }
 
     /// `x[b, token] += win[b, slot(token)]`: un-partition, un-shift, crop and the residual add.
     pub fn scatter_add(&self, win: &[f32], batch: usize, c: usize, x: &mut [f32]) {
+        self.for_each_token(win, batch, c, x, super::kernels::add_assign);
+    }
+
+    /// `f(out[b, slot], tokens[b, token(slot)])` for every slot, `None` for a padded one (rows
+    /// `width` wide), in parallel.
+    fn for_each_slot(
+        &self,
+        tokens: &[f32],
+        batch: usize,
+        width: usize,
+        out: &mut [f32],
+        f: impl Fn(&mut [f32], Option<&[f32]>) + Sync,
+    ) {
         let n = self.grid.tokens();
         let slots = self.slots();
-        x[..batch * n * c]
-            .par_chunks_mut(c * 64)
+        out[..batch * slots * width]
+            .par_chunks_mut(width * 64)
             .enumerate()
             .for_each(|(chunk, rows)| {
-                for (i, row) in rows.chunks_mut(c).enumerate() {
+                for (i, row) in rows.chunks_mut(width).enumerate() {
+                    let s = chunk * 64 + i;
+                    let (b, slot) = (s / slots, s % slots);
+                    let src = match self.partition[slot] {
+                        PAD => None,
+                        t => Some(&tokens[(b * n + t as usize) * width..][..width]),
+                    };
+                    f(row, src);
+                }
+            });
+    }
+
+    /// `f(out[b, token], win[b, slot(token)])` for every token (rows `width` wide), in
+    /// parallel.
+    fn for_each_token(
+        &self,
+        win: &[f32],
+        batch: usize,
+        width: usize,
+        out: &mut [f32],
+        f: impl Fn(&mut [f32], &[f32]) + Sync,
+    ) {
+        let n = self.grid.tokens();
+        let slots = self.slots();
+        out[..batch * n * width]
+            .par_chunks_mut(width * 64)
+            .enumerate()
+            .for_each(|(chunk, rows)| {
+                for (i, row) in rows.chunks_mut(width).enumerate() {
                     let t = chunk * 64 + i;
                     let (b, tok) = (t / n, t % n);
-                    let src = (b * slots + self.reverse[tok] as usize) * c;
-                    super::kernels::add_assign(row, &win[src..src + c]);
+                    f(
+                        row,
+                        &win[(b * slots + self.reverse[tok] as usize) * width..][..width],
+                    );
                 }
             });
     }

@@ -302,7 +302,17 @@ impl PackedB {
     /// [`PackedB::new`]. The products will use its rows in whole segments of `segment` rows
     /// (which divides `k`).
     pub fn for_tiles(w: &[f32], k: usize, n: usize, segment: usize) -> Self {
-        if isa() == Isa::Amx && n >= TILES_MIN_COLS && segment > 0 && k % segment == 0 {
+        if n >= TILES_MIN_COLS {
+            Self::on_tile_unit(w, k, n, segment)
+        } else {
+            Self::new(w, k, n)
+        }
+    }
+
+    /// Packs for the tile unit when [`isa`] is [`Isa::Amx`] (in segments of `segment` rows,
+    /// which must divide `k`), else as [`PackedB::new`].
+    fn on_tile_unit(w: &[f32], k: usize, n: usize, segment: usize) -> Self {
+        if isa() == Isa::Amx && segment > 0 && k % segment == 0 {
             Self {
                 store: Store::Tiles(super::amx::TilePanels::new(w, k, n, segment)),
                 k,
@@ -326,15 +336,7 @@ impl PackedB {
     /// each input pixel is split once for all nine taps ([`super::amx::conv3x3_rows`]), so
     /// even the head's 32 output channels repay it. Else as [`PackedB::new`].
     pub fn for_convolution(w: &[f32], k: usize, n: usize, cin: usize) -> Self {
-        if isa() == Isa::Amx && cin > 0 && k % cin == 0 {
-            Self {
-                store: Store::Tiles(super::amx::TilePanels::new(w, k, n, cin)),
-                k,
-                n,
-            }
-        } else {
-            Self::new(w, k, n)
-        }
+        Self::on_tile_unit(w, k, n, cin)
     }
 
     /// The tile unit's packing, when the products run there.
