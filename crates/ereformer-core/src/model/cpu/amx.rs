@@ -155,23 +155,20 @@ impl TilePanels {
         let panels = n.div_ceil(16).next_multiple_of(2);
         let mut data = vec![0u16; panels * chunks * 3 * TILE];
         // One panel per task (the weights of a large network take a second or so serially).
-        use rayon::prelude::*;
-        data.par_chunks_mut(chunks * 3 * TILE)
-            .enumerate()
-            .for_each(|(p, panel)| {
-                for col in p * 16..n.min(p * 16 + 16) {
-                    let j = col - p * 16;
-                    for kk in 0..k {
-                        let (s, within) = (kk / seg, kk % seg);
-                        let chunk = s * seg_chunks + within / CHUNK;
-                        let row = within % CHUNK;
-                        let at = chunk * 3 * TILE + (row / 2) * 32 + j * 2 + (row & 1);
-                        for (q, v) in split3(w[kk * n + col]).into_iter().enumerate() {
-                            panel[at + q * TILE] = v;
-                        }
+        super::threads::for_each_chunk_mut(&mut data, chunks * 3 * TILE, |p, panel| {
+            for col in p * 16..n.min(p * 16 + 16) {
+                let j = col - p * 16;
+                for kk in 0..k {
+                    let (s, within) = (kk / seg, kk % seg);
+                    let chunk = s * seg_chunks + within / CHUNK;
+                    let row = within % CHUNK;
+                    let at = chunk * 3 * TILE + (row / 2) * 32 + j * 2 + (row & 1);
+                    for (q, v) in split3(w[kk * n + col]).into_iter().enumerate() {
+                        panel[at + q * TILE] = v;
                     }
                 }
-            });
+            }
+        });
         Self {
             data,
             k,

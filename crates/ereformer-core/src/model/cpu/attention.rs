@@ -3,7 +3,7 @@
 
 use std::cell::RefCell;
 
-use rayon::prelude::*;
+use super::threads;
 
 use super::gemm::{gemm_serial, Mat};
 use super::kernels::{layer_norm_row, softmax_in_place, softmax_row};
@@ -142,10 +142,10 @@ impl CpuWindows {
     ) {
         let n = self.grid.tokens();
         let slots = self.slots();
-        out[..batch * slots * width]
-            .par_chunks_mut(width * 64)
-            .enumerate()
-            .for_each(|(chunk, rows)| {
+        threads::for_each_chunk_mut(
+            &mut out[..batch * slots * width],
+            width * 64,
+            |chunk, rows| {
                 for (i, row) in rows.chunks_mut(width).enumerate() {
                     let s = chunk * 64 + i;
                     let (b, slot) = (s / slots, s % slots);
@@ -155,7 +155,8 @@ impl CpuWindows {
                     };
                     f(row, src);
                 }
-            });
+            },
+        );
     }
 
     /// `f(out[b, token], win[b, slot(token)])` for every token (rows `width` wide), in
@@ -170,19 +171,16 @@ impl CpuWindows {
     ) {
         let n = self.grid.tokens();
         let slots = self.slots();
-        out[..batch * n * width]
-            .par_chunks_mut(width * 64)
-            .enumerate()
-            .for_each(|(chunk, rows)| {
-                for (i, row) in rows.chunks_mut(width).enumerate() {
-                    let t = chunk * 64 + i;
-                    let (b, tok) = (t / n, t % n);
-                    f(
-                        row,
-                        &win[(b * slots + self.reverse[tok] as usize) * width..][..width],
-                    );
-                }
-            });
+        threads::for_each_chunk_mut(&mut out[..batch * n * width], width * 64, |chunk, rows| {
+            for (i, row) in rows.chunks_mut(width).enumerate() {
+                let t = chunk * 64 + i;
+                let (b, tok) = (t / n, t % n);
+                f(
+                    row,
+                    &win[(b * slots + self.reverse[tok] as usize) * width..][..width],
+                );
+            }
+        });
     }
 }
 
@@ -695,47 +693,44 @@ fn attention_impl(
     let d = c / heads;
     let scale = (d as f32).powf(-0.5);
     let rs = 3 * c;
-    out[..total_windows * m * c]
-        .par_chunks_mut(m * c)
-        .enumerate()
-        .for_each(|(w, o)| {
-            let base = &qkv[w * m * rs..(w + 1) * m * rs];
-            let mask = mask.map(|mk| {
-                let wi = w % windows_per_batch;
-                &mk[wi * m * m..(wi + 1) * m * m]
-            });
-            if specialised && d == 32 && m <= MP {
-                return window_heads_d32(base, o, m, c, heads, scale, bias, mask);
+    threads::for_each_chunk_mut(&mut out[..total_windows * m * c], m * c, |w, o| {
+        let base = &qkv[w * m * rs..(w + 1) * m * rs];
+        let mask = mask.map(|mk| {
+            let wi = w % windows_per_batch;
+            &mk[wi * m * m..(wi + 1) * m * m]
+        });
+        if specialised && d == 32 && m <= MP {
+            return window_heads_d32(base, o, m, c, heads, scale, bias, mask);
+        }
+        LOGITS.with(|cell| {
+            let mut logits = cell.borrow_mut();
+            if logits.len() < m * m {
+                logits.resize(m * m, 0.0);
             }
-            LOGITS.with(|cell| {
-                let mut logits = cell.borrow_mut();
-                if logits.len() < m * m {
-                    logits.resize(m * m, 0.0);
-                }
-                let logits = &mut logits[..m * m];
-                for h in 0..heads {
-                    let q = Mat::rm(&base[h * d..], m, d, rs);
-                    let kt = Mat::tr(&base[c + h * d..], d, m, rs);
-                    gemm_serial(q, kt, logits, m, false);
-                    let bh = &bias[h * m * m..(h + 1) * m * m];
-                    match mask {
-                        Some(mk) => {
-                            for ((l, &b), &mv) in logits.iter_mut().zip(bh).zip(mk) {
-                                *l = *l * scale + b + mv;
-                            }
-                        }
-                        None => {
-                            for (l, &b) in logits.iter_mut().zip(bh) {
-                                *l = *l * scale + b;
-                            }
+            let logits = &mut logits[..m * m];
+            for h in 0..heads {
+                let q = Mat::rm(&base[h * d..], m, d, rs);
+                let kt = Mat::tr(&base[c + h * d..], d, m, rs);
+                gemm_serial(q, kt, logits, m, false);
+                let bh = &bias[h * m * m..(h + 1) * m * m];
+                match mask {
+                    Some(mk) => {
+                        for ((l, &b), &mv) in logits.iter_mut().zip(bh).zip(mk) {
+                            *l = *l * scale + b + mv;
                         }
                     }
-                    logits.chunks_mut(m).for_each(softmax_row);
-                    let v = Mat::rm(&base[2 * c + h * d..], m, d, rs);
-                    gemm_serial(Mat::rm(logits, m, m, m), v, &mut o[h * d..], c, false);
+                    None => {
+                        for (l, &b) in logits.iter_mut().zip(bh) {
+                            *l = *l * scale + b;
+                        }
+                    }
                 }
-            });
+                logits.chunks_mut(m).for_each(softmax_row);
+                let v = Mat::rm(&base[2 * c + h * d..], m, d, rs);
+                gemm_serial(Mat::rm(logits, m, m, m), v, &mut o[h * d..], c, false);
+            }
         });
+    });
 }
 
 #[cfg(test)]

@@ -3,19 +3,20 @@
 //! Every product of the network is `C = A·B (+ C)` on row-major f32 buffers with arbitrary
 //! strides. Two libraries are wired in and selectable at run time ([`set_gemm_backend`]) so
 //! they can be compared on the network's real shapes (`benches/cpu_kernels.rs`): bluss'
-//! `matrixmultiply` (serial; parallelised here by rayon over row or column blocks, or by its
-//! own thread tree when built with the `matmul-threading` feature) and sarah-quinones' `gemm`
-//! (rayon-parallel). Both pick AVX-512 / AVX2+FMA kernels by run-time detection, so the binary
+//! `matrixmultiply` and sarah-quinones' `gemm`, both called serially and parallelised here
+//! over row or column blocks on the native path's pool (or, for `matrixmultiply`, by its own
+//! thread tree when built with the `matmul-threading` feature). Both pick AVX-512 / AVX2+FMA kernels by run-time detection, so the binary
 //! runs on any x86-64.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use super::isa::{isa, Isa};
+use super::threads;
 
 /// Which library runs the large products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GemmBackend {
-    /// `matrixmultiply`, threaded by rayon over row blocks (each block one serial call).
+    /// `matrixmultiply`, threaded over row blocks (each block one serial call).
     MatrixMultiply,
     /// `matrixmultiply` with its own thread tree.
     MatrixMultiplyThreaded,
@@ -123,71 +124,63 @@ pub fn gemm_with(
     } else {
         backend
     };
-    if backend == GemmBackend::MatrixMultiply && threads && m * n * k >= 1 << 20 {
-        a.check();
-        b.check();
-        use rayon::prelude::*;
-        let tasks = (rayon::current_num_threads() * 2).max(1);
+    // Threaded products are cut into row blocks (or column blocks when the rows are few), one
+    // serial product each, on the native path's pool; `MatrixMultiplyThreaded` uses
+    // matrixmultiply's own threads instead.
+    if backend != GemmBackend::MatrixMultiplyThreaded && threads && m * n * k >= 1 << 20 {
+        let tasks = (threads::current_num_threads() * 2).max(1);
         if m >= tasks * 64 {
-            // Row blocks (multiples of 32 rows), one serial product each.
+            // Row blocks (multiples of 32 rows).
             let per = m.div_ceil(tasks).div_ceil(32) * 32;
             let limit = (m - 1) * rsc + n;
-            c[..limit]
-                .par_chunks_mut(per * rsc)
-                .enumerate()
-                .for_each(|(i, cc)| {
-                    let r0 = i * per;
-                    let sub = Mat {
-                        data: &a.data[r0 * a.rs..],
-                        rows: per.min(m - r0),
-                        ..a
-                    };
-                    gemm_with(
-                        GemmBackend::MatrixMultiply,
-                        sub,
-                        b,
-                        cc,
-                        rsc,
-                        accumulate,
-                        false,
-                    );
-                });
+            threads::for_each_chunk_mut(&mut c[..limit], per * rsc, |i, cc| {
+                let r0 = i * per;
+                let sub = Mat {
+                    data: &a.data[r0 * a.rs..],
+                    rows: per.min(m - r0),
+                    ..a
+                };
+                gemm_with(backend, sub, b, cc, rsc, accumulate, false);
+            });
             return;
         }
         if n >= 128 {
             // Few rows, many outputs (the coarse scales): column blocks of B and C.
             let per = n.div_ceil(tasks).div_ceil(32) * 32;
-            let blocks = n.div_ceil(per);
             let cptr = SendPtr(c.as_mut_ptr());
-            (0..blocks).into_par_iter().for_each(|i| {
+            threads::for_each(n.div_ceil(per), |i| {
                 let c0 = i * per;
-                let cols = per.min(n - c0);
+                let block = Mat {
+                    data: &b.data[c0 * b.cs..],
+                    cols: per.min(n - c0),
+                    ..b
+                };
                 // SAFETY: the blocks write disjoint columns of C, all inside `c` (checked
                 // above), and the views of A and B were checked too.
-                unsafe {
-                    matrixmultiply::sgemm(
-                        m,
-                        k,
-                        cols,
-                        1.0,
-                        a.data.as_ptr(),
-                        a.rs as isize,
-                        a.cs as isize,
-                        b.data.as_ptr().add(c0 * b.cs),
-                        b.rs as isize,
-                        b.cs as isize,
-                        if accumulate { 1.0 } else { 0.0 },
-                        cptr.get().add(c0),
-                        rsc as isize,
-                        1,
-                    )
-                }
+                unsafe { serial_product(backend, a, block, cptr.get().add(c0), rsc, accumulate) }
             });
             return;
         }
     }
+    // SAFETY: every view was bounds-checked above.
+    unsafe { serial_product(backend, a, b, c.as_mut_ptr(), rsc, accumulate) }
+}
+
+/// `C (+)= A·B` on one thread, through `backend`'s library.
+///
+/// # Safety
+/// The views of A and B must be in bounds (`Mat::check`), and `c` must point at `m` rows of
+/// `n` writable floats with row stride `rsc`, not read or written by anything else meanwhile.
+unsafe fn serial_product(
+    backend: GemmBackend,
+    a: Mat,
+    b: Mat,
+    c: *mut f32,
+    rsc: usize,
+    accumulate: bool,
+) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
     match backend {
-        // SAFETY: every view was bounds-checked above.
         GemmBackend::MatrixMultiply | GemmBackend::MatrixMultiplyThreaded => unsafe {
             matrixmultiply::sgemm(
                 m,
@@ -201,22 +194,17 @@ pub fn gemm_with(
                 b.rs as isize,
                 b.cs as isize,
                 if accumulate { 1.0 } else { 0.0 },
-                c.as_mut_ptr(),
+                c,
                 rsc as isize,
                 1,
             )
         },
         GemmBackend::Gemm => unsafe {
-            let par = if threads && m * n * k >= 1 << 16 {
-                gemm::Parallelism::Rayon(0)
-            } else {
-                gemm::Parallelism::None
-            };
             gemm::gemm(
                 m,
                 n,
                 k,
-                c.as_mut_ptr(),
+                c,
                 1,
                 rsc as isize,
                 accumulate,
@@ -231,7 +219,7 @@ pub fn gemm_with(
                 false,
                 false,
                 false,
-                par,
+                gemm::Parallelism::None,
             )
         },
     }
@@ -891,7 +879,7 @@ pub(super) fn for_each_task(
     run: impl Fn(usize, std::ops::Range<usize>) + Sync,
 ) {
     let workers = if threads && flop >= 1 << 21 {
-        rayon::current_num_threads()
+        threads::current_num_threads()
     } else {
         1
     };
@@ -904,8 +892,7 @@ pub(super) fn for_each_task(
     };
     let tasks = row_blocks * groups;
     if workers > 1 && tasks > 1 {
-        use rayon::prelude::*;
-        (0..tasks).into_par_iter().for_each(task);
+        threads::for_each(tasks, task);
     } else {
         (0..tasks).for_each(task);
     }

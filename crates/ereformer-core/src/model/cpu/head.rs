@@ -7,7 +7,7 @@
 //! `Σ_{ky,kx} in[j + ky·(w+2) + kx] · W[ky, kx]`: nine GEMMs on row-shifted views of one
 //! buffer, no im2col copy at all.
 
-use rayon::prelude::*;
+use super::threads;
 
 use super::gemm::packed_gemm_rows;
 use super::kernels::dispatch;
@@ -111,19 +111,16 @@ pub fn resize_cols(
     out: &mut [f32],
     w_out: usize,
 ) {
-    out[..h * w_out * ch]
-        .par_chunks_mut(w_out * ch)
-        .enumerate()
-        .for_each(|(r, dst)| {
-            resize_row(
-                &inp[r * wp * ch..(r + 1) * wp * ch],
-                ch,
-                &taps.index,
-                &taps.weight,
-                ch,
-                dst,
-            )
-        });
+    threads::for_each_chunk_mut(&mut out[..h * w_out * ch], w_out * ch, |r, dst| {
+        resize_row(
+            &inp[r * wp * ch..(r + 1) * wp * ch],
+            ch,
+            &taps.index,
+            &taps.weight,
+            ch,
+            dst,
+        )
+    });
 }
 
 /// Row pass: `cols [h_in, w, ch]` → the bordered map `pad [(h_out + 3)·wp, ch]` (border zeroed).
@@ -139,10 +136,10 @@ pub fn resize_rows(
     let row_len = wp * ch;
     pad[..row_len].fill(0.0);
     pad[(h_out + 1) * row_len..(h_out + 3) * row_len].fill(0.0);
-    pad[row_len..(h_out + 1) * row_len]
-        .par_chunks_mut(row_len)
-        .enumerate()
-        .for_each(|(y, prow)| {
+    threads::for_each_chunk_mut(
+        &mut pad[row_len..(h_out + 1) * row_len],
+        row_len,
+        |y, prow| {
             prow[..ch].fill(0.0);
             prow[(w + 1) * ch..].fill(0.0);
             let idx = taps.index[y];
@@ -155,7 +152,8 @@ pub fn resize_rows(
                 taps.weight[y],
                 &mut prow[ch..(w + 1) * ch],
             );
-        });
+        },
+    );
 }
 
 /// 3×3 convolution (padding 1) of the bordered map `inp` (`h` rows of padded width `wp`) into
@@ -173,10 +171,10 @@ pub fn conv3x3_tiled(
     assert_eq!(conv.k, 3, "3×3 convolution");
     let (cin, cout) = (conv.cin, conv.cout);
     assert!(inp.len() >= (h + 3) * wp * cin, "bordered input");
-    out[..h * wp * cout]
-        .par_chunks_mut(tile_rows * wp * cout)
-        .enumerate()
-        .for_each(|(ti, tile)| {
+    threads::for_each_chunk_mut(
+        &mut out[..h * wp * cout],
+        tile_rows * wp * cout,
+        |ti, tile| {
             let rows = tile.len() / cout;
             let j0 = ti * tile_rows * wp;
             if let Some(tp) = conv.packed.tiles() {
@@ -201,5 +199,6 @@ pub fn conv3x3_tiled(
                 );
             }
             epilogue(tile);
-        });
+        },
+    );
 }

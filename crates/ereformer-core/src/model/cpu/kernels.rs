@@ -5,7 +5,7 @@
 //! compiled three times (baseline x86-64, AVX2+FMA, AVX-512) and picks one by run-time
 //! feature detection ([`super::isa`]), so binaries still run on CPUs without AVX-512.
 
-use rayon::prelude::*;
+use super::threads;
 
 /// Compiles `$body` for AVX-512 and AVX2+FMA besides the baseline and dispatches at run time.
 macro_rules! dispatch {
@@ -227,20 +227,18 @@ pub fn add_row_parallel(y: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
         return;
     }
     let per = rows_per_task(rs);
-    y[..(rows - 1) * rs + n]
-        .par_chunks_mut(per * rs)
-        .for_each(|chunk| {
-            chunk
-                .chunks_mut(rs)
-                .for_each(|row| add_row(&mut row[..n], b))
-        });
+    threads::for_each_chunk_mut(&mut y[..(rows - 1) * rs + n], per * rs, |_, chunk| {
+        chunk
+            .chunks_mut(rs)
+            .for_each(|row| add_row(&mut row[..n], b))
+    });
 }
 
 /// `y[r] ← GELU(y[r] + b)` for every row, in parallel.
 pub fn bias_gelu_parallel(y: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
     let n = b.len();
     let per = rows_per_task(rs);
-    y[..rows * rs].par_chunks_mut(per * rs).for_each(|chunk| {
+    threads::for_each_chunk_mut(&mut y[..rows * rs], per * rs, |_, chunk| {
         chunk
             .chunks_mut(rs)
             .for_each(|row| bias_gelu_row(&mut row[..n], b))
@@ -258,21 +256,23 @@ pub fn layer_norm_parallel(
     eps: f32,
 ) {
     let per = rows_per_task(c);
-    out[..rows * c]
-        .par_chunks_mut(per * c)
-        .zip(x[..rows * c].par_chunks(per * c))
-        .for_each(|(o, x)| {
-            o.chunks_mut(c)
-                .zip(x.chunks(c))
-                .for_each(|(o, x)| layer_norm_row(x, gamma, beta, eps, o))
-        });
+    threads::for_each_chunk_mut(&mut out[..rows * c], per * c, |i, o| {
+        let x = &x[i * per * c..][..o.len()];
+        o.chunks_mut(c)
+            .zip(x.chunks(c))
+            .for_each(|(o, x)| layer_norm_row(x, gamma, beta, eps, o))
+    });
 }
 
 /// `x += y`, in parallel.
 pub fn add_assign_parallel(x: &mut [f32], y: &[f32]) {
-    x.par_chunks_mut(32768)
-        .zip(y.par_chunks(32768))
-        .for_each(|(a, b)| add_assign(a, b));
+    assert!(
+        y.len() >= x.len(),
+        "adding {} values to {}",
+        y.len(),
+        x.len()
+    );
+    threads::for_each_chunk_mut(x, 32768, |i, a| add_assign(a, &y[i * 32768..][..a.len()]));
 }
 
 #[cfg(test)]

@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use rayon::prelude::*;
+use super::threads;
 
 use super::attention::{window_attention, CpuWindows, LnParams};
 use super::gemm::{gemm_serial, Mat};
@@ -441,7 +441,7 @@ impl CpuNetwork {
         let k = cin * 16;
         let rows = batch * g0.tokens();
         let cols = buf(&mut ws.t, rows * k);
-        cols.par_chunks_mut(k).enumerate().for_each(|(row, out)| {
+        threads::for_each_chunk_mut(cols, k, |row, out| {
             let (b, tok) = (row / g0.tokens(), row % g0.tokens());
             let (r, c) = (tok / g0.w, tok % g0.w);
             for ci in 0..cin {
@@ -584,7 +584,7 @@ impl CpuNetwork {
         let merge = &self.p.merges[i];
         let t = buf(&mut ws.t, rows * 4 * c);
         let x = &ws.x;
-        t.par_chunks_mut(4 * c).enumerate().for_each(|(row, dst)| {
+        threads::for_each_chunk_mut(t, 4 * c, |row, dst| {
             let (b, tok) = (row / out.tokens(), row % out.tokens());
             let (r, cc) = (tok / out.w, tok % out.w);
             GATHER.with(|cell| {
@@ -627,7 +627,7 @@ impl CpuNetwork {
         let u = buf(&mut ws.u, batch * to.tokens() * cout);
         let (kept_h, kept_w) = (to.h / 2, to.w / 2);
         let y = &*y;
-        u.par_chunks_mut(cout).enumerate().for_each(|(row, dst)| {
+        threads::for_each_chunk_mut(u, cout, |row, dst| {
             let (b, tok) = (row / to.tokens(), row % to.tokens());
             let (r, c) = (tok / to.w, tok % to.w);
             let (rr, cc) = (r / 2, c / 2);
@@ -673,15 +673,13 @@ impl CpuNetwork {
         let f = &ws.feats[i][..rows * c];
         // xp = x + P.
         let xp = buf(&mut ws.outs[i], rows * c);
-        xp.par_chunks_mut(c)
-            .zip(f.par_chunks(c))
-            .enumerate()
-            .for_each(|(row, (o, x))| {
-                let pr = &pos[(row % n) * c..][..c];
-                for ((o, &x), &pv) in o.iter_mut().zip(x).zip(pr) {
-                    *o = x + pv;
-                }
-            });
+        threads::for_each_chunk_mut(xp, c, |row, o| {
+            let x = &f[row * c..][..c];
+            let pr = &pos[(row % n) * c..][..c];
+            for ((o, &x), &pv) in o.iter_mut().zip(x).zip(pr) {
+                *o = x + pv;
+            }
+        });
         let t = buf(&mut ws.t, rows * c);
         layer_norm_parallel(xp, t, rows, c, &p.norm1.gamma, &p.norm1.beta, p.norm1.eps);
         let t2 = buf(&mut ws.t2, rows * c);
@@ -689,7 +687,7 @@ impl CpuNetwork {
         let qkv = buf(&mut ws.qkv, rows * 3 * c);
         p.qkv_input.forward(t, rows, c, qkv);
         p.qkv_state.forward_to(t2, rows, c, qkv, 3 * c, true);
-        qkv.par_chunks_mut(3 * c * 16).for_each(|chunk| {
+        threads::for_each_chunk_mut(qkv, 3 * c * 16, |_, chunk| {
             chunk
                 .chunks_mut(3 * c)
                 .for_each(|row| phi_inplace(&mut row[..2 * c]))
@@ -697,7 +695,7 @@ impl CpuNetwork {
         // Associative, un-normalised linear attention: KV_h = φ(k_h)ᵀ v_h, o_h = φ(q_h) KV_h.
         let qkv = &*qkv;
         let kvm = buf(&mut ws.kvm, batch * heads * d * d);
-        kvm.par_chunks_mut(d * d).enumerate().for_each(|(bh, out)| {
+        threads::for_each_chunk_mut(kvm, d * d, |bh, out| {
             let (b, h) = (bh / heads, bh % heads);
             let base = &qkv[b * n * 3 * c..];
             let kt = Mat::tr(&base[c + h * d..], d, n, 3 * c);
@@ -707,25 +705,23 @@ impl CpuNetwork {
         let kvm = &*kvm;
         let o = buf(&mut ws.o, rows * c);
         const CHUNK: usize = 256;
-        o.par_chunks_mut(CHUNK * c)
-            .enumerate()
-            .for_each(|(ci, oc)| {
-                let r0 = ci * CHUNK;
-                let nr = oc.len() / c;
-                // Rows of one chunk may straddle two batch elements: split at the boundary.
-                let mut r = 0;
-                while r < nr {
-                    let row = r0 + r;
-                    let b = row / n;
-                    let take = ((b + 1) * n - row).min(nr - r);
-                    for h in 0..heads {
-                        let q = Mat::rm(&qkv[row * 3 * c + h * d..], take, d, 3 * c);
-                        let kv = Mat::rm(&kvm[(b * heads + h) * d * d..], d, d, d);
-                        gemm_serial(q, kv, &mut oc[r * c + h * d..], c, false);
-                    }
-                    r += take;
+        threads::for_each_chunk_mut(o, CHUNK * c, |ci, oc| {
+            let r0 = ci * CHUNK;
+            let nr = oc.len() / c;
+            // Rows of one chunk may straddle two batch elements: split at the boundary.
+            let mut r = 0;
+            while r < nr {
+                let row = r0 + r;
+                let b = row / n;
+                let take = ((b + 1) * n - row).min(nr - r);
+                for h in 0..heads {
+                    let q = Mat::rm(&qkv[row * 3 * c + h * d..], take, d, 3 * c);
+                    let kv = Mat::rm(&kvm[(b * heads + h) * d * d..], d, d, d);
+                    gemm_serial(q, kv, &mut oc[r * c + h * d..], c, false);
                 }
-            });
+                r += take;
+            }
+        });
         let a = buf(&mut ws.a, rows * c);
         p.proj.forward(o, rows, c, a);
         p.proj.add_bias(a, rows, c);
@@ -738,10 +734,10 @@ impl CpuNetwork {
         p.gate.forward_cols(s, rows, c, gate, c, true, c, c);
         p.gate.add_bias(gate, rows, c);
         let a = &ws.a[..rows * c];
-        s.par_chunks_mut(c * 64)
-            .zip(gate.par_chunks(c * 64))
-            .zip(a.par_chunks(c * 64))
-            .for_each(|((s, g), a)| gate_update_row(g, a, s));
+        threads::for_each_chunk_mut(&mut s[..rows * c], c * 64, |i, s| {
+            let at = i * c * 64..i * c * 64 + s.len();
+            gate_update_row(&gate[at.clone()], &a[at], s)
+        });
         rec.put(&format!("GRViT_{i}.attn"), vec![batch, n, c], a);
         // MLP on the output, in place.
         std::mem::swap(&mut ws.x, &mut ws.outs[i]);
@@ -785,10 +781,10 @@ impl CpuNetwork {
             let norm = &self.p.head_norm;
             let pad0 = buf(&mut ws.pad0, (h0 + 3) * wp0 * c0);
             pad0.fill(0.0);
-            pad0[wp0 * c0..(h0 + 1) * wp0 * c0]
-                .par_chunks_mut(wp0 * c0)
-                .enumerate()
-                .for_each(|(r, prow)| {
+            threads::for_each_chunk_mut(
+                &mut pad0[wp0 * c0..(h0 + 1) * wp0 * c0],
+                wp0 * c0,
+                |r, prow| {
                     for col in 0..w0 {
                         let src = &y[(r * w0 + col) * c0..][..c0];
                         layer_norm_row(
@@ -799,7 +795,8 @@ impl CpuNetwork {
                             &mut prow[(col + 1) * c0..][..c0],
                         );
                     }
-                });
+                },
+            );
             if recording {
                 for r in 0..h0 {
                     for col in 0..w0 {
