@@ -40,6 +40,7 @@
 //! and AVX512-BF16 (which splits the activations), and the kernel granted this process the tile
 //! state (Linux `arch_prctl`).
 
+use super::gemm::Epilogue;
 use std::cell::RefCell;
 
 /// Inner rows of one chunk (one tile's depth in bf16).
@@ -698,6 +699,7 @@ unsafe fn multiply_rows(
     ldc: usize,
     rows: usize,
     accumulate: bool,
+    epilogue: Epilogue,
 ) {
     let n = tp.n;
     let mut edge = EdgeTile([0.0; ROWS * 32]);
@@ -720,6 +722,7 @@ unsafe fn multiply_rows(
             ldc,
             rows,
         );
+        epilogue.apply(true, ct, ldc, rows, col0, cols);
         if rows == ROWS && cols == 32 {
             kernel(b0, b1, ct, ldc * 4, accumulate);
         } else {
@@ -738,6 +741,7 @@ unsafe fn multiply_rows(
                 std::ptr::copy_nonoverlapping(e.add(r * 32), ct.add(r * ldc), cols);
             }
         }
+        epilogue.apply(false, ct, ldc, rows, col0, cols);
     }
 }
 
@@ -767,6 +771,7 @@ pub fn gemm_rows(
     c: &mut [f32],
     ldc: usize,
     accumulate: bool,
+    epilogue: Epilogue,
     threads: bool,
 ) {
     assert!(
@@ -824,7 +829,18 @@ pub fn gemm_rows(
                     let a = packed.as_ptr();
                     let kernel =
                         |b0, b1, c, ldc_bytes, load| block(a, b0, b1, chunks, c, ldc_bytes, load);
-                    multiply_rows(kernel, a, tp, first_chunk, group, ct, ldc, rows, accumulate);
+                    multiply_rows(
+                        kernel,
+                        a,
+                        tp,
+                        first_chunk,
+                        group,
+                        ct,
+                        ldc,
+                        rows,
+                        accumulate,
+                        epilogue,
+                    );
                     release();
                 }
             });
@@ -928,7 +944,18 @@ pub fn conv3x3_rows(
                     )
                 };
                 let ct = c.as_mut_ptr().add(r0 * n);
-                multiply_rows(kernel, a, tp, 0, 0..tp.panels / 2, ct, n, nr, false);
+                multiply_rows(
+                    kernel,
+                    a,
+                    tp,
+                    0,
+                    0..tp.panels / 2,
+                    ct,
+                    n,
+                    nr,
+                    false,
+                    Epilogue::None,
+                );
             }
             release();
         }
@@ -1068,6 +1095,7 @@ mod tests {
             &mut got,
             n,
             accumulate,
+            Epilogue::None,
             true,
         );
         for r in 0..m {

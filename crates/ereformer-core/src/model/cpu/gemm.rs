@@ -771,10 +771,68 @@ fn tile(
     }
 }
 
+/// What a product does to each block of C around computing it, while the block is in L1: the
+/// layers' bias and the FFN's GELU, without a pass of their own over C (and without a
+/// parallel loop of their own). The arithmetic and its order are those of the separate
+/// passes, so the results are the same bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Epilogue<'a> {
+    None,
+    /// `C ← A·B + b` (or `C ← (C + A·B) + b` when accumulating).
+    Bias(&'a [f32]),
+    /// `C ← GELU(A·B + b)`.
+    BiasGelu(&'a [f32]),
+    /// `C ← GELU(A·B)`.
+    Gelu,
+    /// `C ← (C + b) + A·B`: the bias goes into C before the product adds to it.
+    BiasFirst(&'a [f32]),
+}
+
+impl Epilogue<'_> {
+    /// Panics unless a bias covers the product's `n` columns.
+    fn check(&self, n: usize) {
+        if let Self::Bias(b) | Self::BiasGelu(b) | Self::BiasFirst(b) = self {
+            assert!(b.len() >= n, "a bias of {} for {n} outputs", b.len());
+        }
+    }
+
+    /// Applies the part that comes before the product (`before`) or after it to the `rows` ×
+    /// `cols` block of C at `c` (row stride `ldc`), whose first column is column `col0`.
+    ///
+    /// # Safety
+    /// `c` points at that block, in bounds and accessed by nothing else meanwhile.
+    pub(super) unsafe fn apply(
+        self,
+        before: bool,
+        c: *mut f32,
+        ldc: usize,
+        rows: usize,
+        col0: usize,
+        cols: usize,
+    ) {
+        if rows == 0 || cols == 0 {
+            return;
+        }
+        let block = || unsafe { std::slice::from_raw_parts_mut(c, (rows - 1) * ldc + cols) };
+        use super::kernels::{add_rows, bias_gelu_rows};
+        match (self, before) {
+            (Self::BiasFirst(b), true) | (Self::Bias(b), false) => {
+                add_rows(block(), rows, ldc, &b[col0..col0 + cols])
+            }
+            (Self::BiasGelu(b), false) => {
+                bias_gelu_rows(block(), rows, ldc, cols, Some(&b[col0..col0 + cols]))
+            }
+            (Self::Gelu, false) => bias_gelu_rows(block(), rows, ldc, cols, None),
+            _ => {}
+        }
+    }
+}
+
 /// `C[m, n] (+)= A[m, from..from+len] · B[from..from+len, :]` for row-major A (row stride
 /// `lda`, `a` starting at column `from`) and C (row stride `ldc`), B pre-packed; `len` rows of
-/// B starting at row `from` (a product with one part of a concatenated input). Parallel over
-/// tiles of 48 rows × a group of panels, as many tasks as keep both cores busy.
+/// B starting at row `from` (a product with one part of a concatenated input), with
+/// `epilogue` applied block by block. Parallel over tiles of 48 rows × a group of panels, as
+/// many tasks as keep both cores busy.
 #[allow(clippy::too_many_arguments)]
 pub fn packed_gemm_rows(
     a: &[f32],
@@ -786,12 +844,18 @@ pub fn packed_gemm_rows(
     c: &mut [f32],
     ldc: usize,
     accumulate: bool,
+    epilogue: Epilogue,
     threads: bool,
 ) {
     let (k, n) = (len, pb.n);
     if m == 0 || n == 0 {
         return;
     }
+    epilogue.check(n);
+    assert!(
+        accumulate || !matches!(epilogue, Epilogue::BiasFirst(_)),
+        "a bias added before a product that overwrites C"
+    );
     assert!(
         from + len <= pb.k,
         "rows {from}..{} of a {}-row weight",
@@ -809,11 +873,18 @@ pub fn packed_gemm_rows(
                 c[r * ldc..r * ldc + n].fill(0.0);
             }
         }
+        // SAFETY: C's view was checked above.
+        unsafe {
+            epilogue.apply(true, c.as_mut_ptr(), ldc, m, 0, n);
+            epilogue.apply(false, c.as_mut_ptr(), ldc, m, 0, n);
+        }
         return;
     }
     let panels_f32 = match &pb.store {
         Store::Tiles(tiles) => {
-            return super::amx::gemm_rows(a, lda, m, tiles, from, len, c, ldc, accumulate, threads)
+            return super::amx::gemm_rows(
+                a, lda, m, tiles, from, len, c, ldc, accumulate, epilogue, threads,
+            )
         }
         Store::Panels(panels) => panels,
     };
@@ -844,6 +915,8 @@ pub fn packed_gemm_rows(
                 // SAFETY: tasks write disjoint tiles (distinct row blocks or panels) of C, all
                 // inside `c` (bounds checked above); C is not read by anyone else meanwhile.
                 let cs = unsafe { std::slice::from_raw_parts_mut(cptr.get().add(ct), c_len - ct) };
+                // SAFETY: the tile's rows × columns lie inside `cs`.
+                unsafe { epilogue.apply(true, cs.as_mut_ptr(), ldc, tr, p * NB, cols) };
                 tile(
                     level,
                     tr,
@@ -858,6 +931,8 @@ pub fn packed_gemm_rows(
                     cols,
                     accumulate,
                 );
+                // SAFETY: as above.
+                unsafe { epilogue.apply(false, cs.as_mut_ptr(), ldc, tr, p * NB, cols) };
                 r += tr;
             }
             p += span;
@@ -908,7 +983,19 @@ pub fn packed_gemm(
     ldc: usize,
     accumulate: bool,
 ) {
-    packed_gemm_rows(a, lda, m, pb, 0, pb.k, c, ldc, accumulate, true)
+    packed_gemm_rows(
+        a,
+        lda,
+        m,
+        pb,
+        0,
+        pb.k,
+        c,
+        ldc,
+        accumulate,
+        Epilogue::None,
+        true,
+    )
 }
 
 /// A linear layer `y = x·Wᵀ + b`, the weight held only pre-packed ([`PackedB`] of burn's
@@ -944,12 +1031,13 @@ impl Linear {
         }
     }
 
-    /// `y[rows, d_out] = x[rows, d_in]·W (+ b)`; `x` has row stride `rsx`.
+    /// `y[rows, d_out] = x[rows, d_in]·W + b`; `x` has row stride `rsx`.
     pub fn forward(&self, x: &[f32], rows: usize, rsx: usize, y: &mut [f32]) {
         self.forward_to(x, rows, rsx, y, self.d_out, false);
     }
 
-    /// With an explicit output row stride; `accumulate` adds to `y` (the bias too).
+    /// With an explicit output row stride; `accumulate` adds the layer's output to `y` (the
+    /// bias first, then the product).
     pub fn forward_to(
         &self,
         x: &[f32],
@@ -959,11 +1047,26 @@ impl Linear {
         rsy: usize,
         accumulate: bool,
     ) {
-        self.forward_cols(x, rows, rsx, y, rsy, accumulate, 0, self.d_in);
+        let epilogue = match (&self.bias, accumulate) {
+            (None, _) => Epilogue::None,
+            (Some(b), false) => Epilogue::Bias(b),
+            (Some(b), true) => Epilogue::BiasFirst(b),
+        };
+        self.forward_cols(x, rows, rsx, y, rsy, accumulate, 0, self.d_in, epilogue);
+    }
+
+    /// `y = GELU(x·W + b)` (row stride `d_out`): the FFN's first layer.
+    pub fn forward_gelu(&self, x: &[f32], rows: usize, rsx: usize, y: &mut [f32]) {
+        let epilogue = match &self.bias {
+            None => Epilogue::Gelu,
+            Some(b) => Epilogue::BiasGelu(b),
+        };
+        self.forward_cols(x, rows, rsx, y, self.d_out, false, 0, self.d_in, epilogue);
     }
 
     /// Uses only the input features `from..from+len` of the weight (a product with one part
-    /// of a concatenated input).
+    /// of a concatenated input) and applies `epilogue` (the bias is the caller's choice:
+    /// [`Linear::bias_epilogue`] on the last part).
     #[allow(clippy::too_many_arguments)]
     pub fn forward_cols(
         &self,
@@ -975,6 +1078,7 @@ impl Linear {
         accumulate: bool,
         from: usize,
         len: usize,
+        epilogue: Epilogue,
     ) {
         packed_gemm_rows(
             x,
@@ -986,20 +1090,19 @@ impl Linear {
             y,
             rsy,
             accumulate,
+            epilogue,
             true,
         );
+    }
+
+    /// The bias as an epilogue (`Epilogue::None` without one).
+    pub fn bias_epilogue(&self) -> Epilogue<'_> {
+        self.bias.as_deref().map_or(Epilogue::None, Epilogue::Bias)
     }
 
     /// The layer's output for an input of zeros: its bias, or zeros without one.
     pub fn bias_or_zero(&self) -> Vec<f32> {
         self.bias.clone().unwrap_or_else(|| vec![0.0; self.d_out])
-    }
-
-    /// Adds the bias to every row of `y` (row stride `rsy`).
-    pub fn add_bias(&self, y: &mut [f32], rows: usize, rsy: usize) {
-        if let Some(bias) = &self.bias {
-            super::kernels::add_row_parallel(y, rows, rsy, bias);
-        }
     }
 }
 
@@ -1079,7 +1182,19 @@ mod tests {
                     false,
                 );
                 let mut got = vec![0.0; m * n];
-                packed_gemm_rows(&a[from..], k, m, &pb, from, len, &mut got, n, false, true);
+                packed_gemm_rows(
+                    &a[from..],
+                    k,
+                    m,
+                    &pb,
+                    from,
+                    len,
+                    &mut got,
+                    n,
+                    false,
+                    Epilogue::None,
+                    true,
+                );
                 let diff = max_diff(&want, &got);
                 assert!(diff < 1e-3, "{m}x{k}x{n} rows {from}+{len}: {diff}");
             }
@@ -1115,10 +1230,68 @@ mod tests {
             false,
         );
         let mut got = vec![0.0; m * n];
-        gate.forward_cols(&a, m, 2 * d, &mut got, n, false, 0, d);
-        gate.forward_cols(&a[d..], m, 2 * d, &mut got, n, true, d, d);
+        gate.forward_cols(&a, m, 2 * d, &mut got, n, false, 0, d, Epilogue::None);
+        gate.forward_cols(&a[d..], m, 2 * d, &mut got, n, true, d, d, Epilogue::None);
         let diff = max_diff(&want, &got);
         assert!(diff < 1e-4, "two segments against one product: {diff}");
+    }
+
+    #[test]
+    fn epilogues_equal_the_separate_passes_bit_for_bit() {
+        // The bias, the bias before an accumulating product and the GELU, applied block by
+        // block inside the product, give exactly what a pass after (or before) it gives: on
+        // f32 panels (n = 96) and, at level `amx`, on the tile unit (n = 160); with a row
+        // stride wider than the output and ragged row blocks.
+        use super::super::kernels::bias_gelu_row;
+        let (m, k) = (70, 64);
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 13) % 29) as f32 * 0.07 - 1.0)
+            .collect();
+        for n in [96, 160] {
+            let w: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 5) % 31) as f32 * 0.03 - 0.45)
+                .collect();
+            let b: Vec<f32> = (0..n).map(|j| (j % 7) as f32 * 0.11 - 0.3).collect();
+            let layer = Linear::new(w.clone(), Some(b.clone()), k, n);
+            let plain = Linear::new(w, None, k, n);
+            let rs = n + 24;
+            let start: Vec<f32> = (0..m * rs).map(|i| (i % 17) as f32 * 0.05 - 0.4).collect();
+            let product = |y: &mut [f32], accumulate: bool| {
+                layer.forward_cols(&a, m, k, y, rs, accumulate, 0, k, Epilogue::None)
+            };
+            let rows = |y: &mut [f32], f: &dyn Fn(&mut [f32])| {
+                y.chunks_mut(rs).for_each(|row| f(&mut row[..n]))
+            };
+            let add_bias = |row: &mut [f32]| row.iter_mut().zip(&b).for_each(|(v, &bb)| *v += bb);
+            // C = A·W + b.
+            let mut want = start.clone();
+            product(&mut want, false);
+            rows(&mut want, &add_bias);
+            let mut got = start.clone();
+            layer.forward_to(&a, m, k, &mut got, rs, false);
+            assert_eq!(want, got, "bias after, n = {n}");
+            // C = (C + b) + A·W.
+            let mut want = start.clone();
+            rows(&mut want, &add_bias);
+            product(&mut want, true);
+            let mut got = start.clone();
+            layer.forward_to(&a, m, k, &mut got, rs, true);
+            assert_eq!(want, got, "bias before an accumulating product, n = {n}");
+            // C = GELU(A·W + b), and GELU(A·W) without a bias.
+            let mut want = vec![0.0; m * n];
+            layer.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
+            want.chunks_mut(n).for_each(|row| bias_gelu_row(row, &b));
+            let mut got = vec![0.0; m * n];
+            layer.forward_gelu(&a, m, k, &mut got);
+            assert_eq!(want, got, "bias and GELU, n = {n}");
+            let mut want = vec![0.0; m * n];
+            plain.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
+            want.chunks_mut(n)
+                .for_each(|row| bias_gelu_row(row, &vec![0.0; n]));
+            let mut got = vec![0.0; m * n];
+            plain.forward_gelu(&a, m, k, &mut got);
+            assert_eq!(want, got, "GELU without a bias, n = {n}");
+        }
     }
 
     #[test]

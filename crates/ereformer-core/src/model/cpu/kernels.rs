@@ -165,14 +165,6 @@ dispatch! {
 }
 
 dispatch! {
-    pub fn add_row(x: &mut [f32], b: &[f32]) {
-        for (v, &bb) in x.iter_mut().zip(b) {
-            *v += bb;
-        }
-    }
-}
-
-dispatch! {
     /// Layer norm of one row into `out` (biased variance, two passes).
     pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
         let n = x.len() as f32;
@@ -219,30 +211,34 @@ dispatch! {
     }
 }
 
-/// `y[r][..b.len()] += b` for every row (row stride `rs`; the last row may be short), in
-/// parallel.
-pub fn add_row_parallel(y: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
-    let n = b.len();
-    if rows == 0 {
-        return;
+dispatch! {
+    /// `x[r·rs..][..b.len()] += b` for `rows` rows of row stride `rs` (a product's bias, on
+    /// one block of its output).
+    pub fn add_rows(x: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
+        for r in 0..rows {
+            for (v, &bb) in x[r * rs..][..b.len()].iter_mut().zip(b) {
+                *v += bb;
+            }
+        }
     }
-    let per = rows_per_task(rs);
-    threads::for_each_chunk_mut(&mut y[..(rows - 1) * rs + n], per * rs, |_, chunk| {
-        chunk
-            .chunks_mut(rs)
-            .for_each(|row| add_row(&mut row[..n], b))
-    });
 }
 
-/// `y[r] ← GELU(y[r] + b)` for every row, in parallel.
-pub fn bias_gelu_parallel(y: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
-    let n = b.len();
-    let per = rows_per_task(rs);
-    threads::for_each_chunk_mut(&mut y[..rows * rs], per * rs, |_, chunk| {
-        chunk
-            .chunks_mut(rs)
-            .for_each(|row| bias_gelu_row(&mut row[..n], b))
-    });
+dispatch! {
+    /// `x[r·rs..][..cols] ← GELU(x + b)` (no `b`: `GELU(x)`) for `rows` rows of row stride
+    /// `rs` (the FFN's first product, on one block of its output).
+    pub fn bias_gelu_rows(x: &mut [f32], rows: usize, rs: usize, cols: usize, b: Option<&[f32]>) {
+        for r in 0..rows {
+            let row = &mut x[r * rs..][..cols];
+            match b {
+                Some(b) => {
+                    for (v, &bb) in row.iter_mut().zip(&b[..cols]) {
+                        *v = gelu(*v + bb);
+                    }
+                }
+                None => row.iter_mut().for_each(|v| *v = gelu(*v)),
+            }
+        }
+    }
 }
 
 /// Layer norm of `rows` rows of width `c` from `x` into `out`, in parallel.

@@ -7,11 +7,11 @@ use std::time::Instant;
 use super::threads;
 
 use super::attention::{window_attention, CpuWindows, LnParams};
-use super::gemm::{gemm_serial, Mat};
+use super::gemm::{gemm_serial, Epilogue, Mat};
 use super::head::{conv3x3_tiled, relu_project_sigmoid, resize_cols, resize_rows, Taps};
 use super::kernels::{
-    add_assign_parallel, add_row_parallel, bias_gelu_parallel, gate_update_row,
-    layer_norm_parallel, layer_norm_row, phi_inplace,
+    add_assign_parallel, add_rows, gate_update_row, layer_norm_parallel, layer_norm_row,
+    phi_inplace,
 };
 use super::params::{Block, Ffn, GrvitParams, Params};
 use crate::model::ereformer::{Ereformer, Stage};
@@ -461,7 +461,6 @@ impl CpuNetwork {
         let c0 = self.p.widths[0];
         let o = buf(&mut ws.o, rows * c0);
         self.p.embed.forward(cols, rows, k, o);
-        self.p.embed.add_bias(o, rows, c0);
         let norm = &self.p.embed_norm;
         let x = buf(&mut ws.x, rows * c0);
         layer_norm_parallel(o, x, rows, c0, &norm.gamma, &norm.beta, norm.eps);
@@ -479,7 +478,6 @@ impl CpuNetwork {
             layer_norm_parallel(&ws.x, t, n, c, &ln.gamma, &ln.beta, ln.eps);
             let rows = buf(&mut ws.hid, n * 3 * c);
             blk.qkv.forward(t, n, c, rows);
-            blk.qkv.add_bias(rows, n, 3 * c);
             let fill = blk.qkv.bias_or_zero();
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
         } else {
@@ -487,7 +485,6 @@ impl CpuNetwork {
             win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
             blk.qkv.forward(t, s, c, qkv);
-            blk.qkv.add_bias(qkv, s, 3 * c);
         }
         self.attend_and_project(blk, batch, win, ws);
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
@@ -521,9 +518,7 @@ impl CpuNetwork {
             );
             let rows = buf(&mut ws.hid, n * 3 * c);
             blk.qkv.forward_to(t, n, c, rows, 3 * c, false);
-            blk.qkv.add_bias(rows, n, 3 * c);
             kv.forward_to(tk, n, c, &mut rows[c..], 3 * c, false);
-            kv.add_bias(&mut rows[c..], n, 3 * c);
             let mut fill = blk.qkv.bias_or_zero();
             fill.extend(kv.bias_or_zero());
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
@@ -534,9 +529,7 @@ impl CpuNetwork {
             win.gather_norm(&ws.outs[scale], batch, c, norm_kv, tk);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
             blk.qkv.forward_to(t, s, c, qkv, 3 * c, false);
-            blk.qkv.add_bias(qkv, s, 3 * c);
             kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, false);
-            kv.add_bias(&mut qkv[c..], s, 3 * c);
         }
         self.attend_and_project(blk, batch, win, ws);
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
@@ -565,12 +558,10 @@ impl CpuNetwork {
             win.scatter(o, batch, c, o_tokens);
             let a = buf(&mut ws.t, n * c);
             blk.proj.forward(o_tokens, n, c, a);
-            blk.proj.add_bias(a, n, c);
             add_assign_parallel(&mut ws.x[..n * c], a);
         } else {
             let a = buf(&mut ws.a, s * c);
             blk.proj.forward(o, s, c, a);
-            blk.proj.add_bias(a, s, c);
             win.scatter_add(a, batch, c, &mut ws.x);
         }
     }
@@ -724,15 +715,15 @@ impl CpuNetwork {
         });
         let a = buf(&mut ws.a, rows * c);
         p.proj.forward(o, rows, c, a);
-        p.proj.add_bias(a, rows, c);
         // out = xp + a.
         let out = &mut ws.outs[i][..rows * c];
         add_assign_parallel(out, a);
         // u = σ(gate([x ; s])), s' = s(1 − u) + a·u.
         let gate = buf(&mut ws.t, rows * c);
-        p.gate.forward_cols(f, rows, c, gate, c, false, 0, c);
-        p.gate.forward_cols(s, rows, c, gate, c, true, c, c);
-        p.gate.add_bias(gate, rows, c);
+        p.gate
+            .forward_cols(f, rows, c, gate, c, false, 0, c, Epilogue::None);
+        let bias = p.gate.bias_epilogue();
+        p.gate.forward_cols(s, rows, c, gate, c, true, c, c, bias);
         let a = &ws.a[..rows * c];
         threads::for_each_chunk_mut(&mut s[..rows * c], c * 64, |i, s| {
             let at = i * c * 64..i * c * 64 + s.len();
@@ -813,7 +804,7 @@ impl CpuNetwork {
             }
             let out0 = buf(&mut ws.conv0, h0 * wp0 * mid);
             conv3x3_tiled(pad0, h0, wp0, conv0, out0, 8, |tile| {
-                add_row_parallel_serial(tile, mid, &conv0.bias)
+                add_rows(tile, tile.len() / mid, mid, &conv0.bias)
             });
             if recording {
                 for ch in 0..mid {
@@ -870,27 +861,15 @@ thread_local! {
     static GATHER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-fn add_row_parallel_serial(tile: &mut [f32], n: usize, b: &[f32]) {
-    for row in tile.chunks_mut(n) {
-        super::kernels::add_row(row, b);
-    }
-}
-
 /// `x ← x + fc2(GELU(fc1(LN(x))))` on `ws.x`.
 fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
     let t = buf(&mut ws.t2, rows * c);
     layer_norm_parallel(&ws.x, t, rows, c, &norm.gamma, &norm.beta, norm.eps);
     let hd = f.fc1.d_out;
     let h = buf(&mut ws.hid, rows * hd);
-    f.fc1.forward(t, rows, c, h);
-    if let Some(b1) = &f.fc1.bias {
-        bias_gelu_parallel(h, rows, hd, b1);
-    }
-    let x = &mut ws.x[..rows * c];
-    if let Some(b2) = &f.fc2.bias {
-        add_row_parallel(x, rows, c, b2);
-    }
-    f.fc2.forward_to(h, rows, hd, x, c, true);
+    f.fc1.forward_gelu(t, rows, c, h);
+    f.fc2
+        .forward_to(h, rows, hd, &mut ws.x[..rows * c], c, true);
 }
 
 /// `pos [G², C]` viewed as `[C, G, G]`, bicubic (align_corners=False) to the grid, as `[N, C]`
