@@ -907,6 +907,10 @@ pub fn packed_gemm_rows(
             let cols = (span * NB).min(n - p * NB);
             let start = (p * pb.k + from) * NB;
             let bp = &panels_f32[start..start + (span - 1) * panel_stride + k * NB];
+            // The epilogue on the whole row block × panel span at once (48 × 32 floats, in L1).
+            let block = cptr.get().wrapping_add(r0 * ldc + p * NB);
+            // SAFETY: the block's rows × columns lie inside `c` and belong to this task.
+            unsafe { epilogue.apply(true, block, ldc, rows, p * NB, cols) };
             let mut r = 0;
             while r < rows {
                 let tr = mr.min(rows - r);
@@ -915,8 +919,6 @@ pub fn packed_gemm_rows(
                 // SAFETY: tasks write disjoint tiles (distinct row blocks or panels) of C, all
                 // inside `c` (bounds checked above); C is not read by anyone else meanwhile.
                 let cs = unsafe { std::slice::from_raw_parts_mut(cptr.get().add(ct), c_len - ct) };
-                // SAFETY: the tile's rows × columns lie inside `cs`.
-                unsafe { epilogue.apply(true, cs.as_mut_ptr(), ldc, tr, p * NB, cols) };
                 tile(
                     level,
                     tr,
@@ -931,10 +933,10 @@ pub fn packed_gemm_rows(
                     cols,
                     accumulate,
                 );
-                // SAFETY: as above.
-                unsafe { epilogue.apply(false, cs.as_mut_ptr(), ldc, tr, p * NB, cols) };
                 r += tr;
             }
+            // SAFETY: as above.
+            unsafe { epilogue.apply(false, block, ldc, rows, p * NB, cols) };
             p += span;
         }
     };

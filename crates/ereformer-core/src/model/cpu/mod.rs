@@ -1,6 +1,6 @@
 //! A native CPU forward path for the EReFormer network: the same math as the burn network
 //! ([`crate::model::Ereformer::forward`], every quirk included), on plain `f32` buffers with
-//! fused kernels, tuned GEMMs and rayon.
+//! fused kernels, tuned GEMMs and a thread pool of its own.
 //!
 //! * [`gemm`]: the matrix multiplies (`matrixmultiply` or `gemm`, both with run-time CPU
 //!   feature detection) and the linear layers.
@@ -12,7 +12,8 @@
 //!   caps it).
 //! * [`attention`]: window tables and the shifted-window attention kernel.
 //! * [`head`]: the head's convolutions (shifted GEMMs) and bicubic resize (4-tap, separable).
-//! * [`threads`]: the pool the kernels run on (subnormals flushed to zero there).
+//! * [`threads`]: the pool the kernels run on (idle workers spin before they park;
+//!   subnormals flushed to zero there).
 //! * [`params`]: the parameters copied out of a loaded burn network.
 //! * [`network`]: [`CpuNetwork`], [`CpuResolution`], [`CpuState`], [`Workspace`].
 
