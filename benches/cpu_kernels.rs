@@ -33,7 +33,7 @@ fn gemms(c: &mut Criterion) {
             bench.iter(|| packed_gemm(&a, k, m, &pb, &mut out, n, false))
         });
         for (name, backend) in [
-            ("matrixmultiply_rayon", GemmBackend::MatrixMultiply),
+            ("matrixmultiply_pool", GemmBackend::MatrixMultiply),
             (
                 "matrixmultiply_threaded",
                 GemmBackend::MatrixMultiplyThreaded,
