@@ -247,9 +247,10 @@ pub struct PackedB {
 
 /// Output columns from which a product runs faster on the tile unit: the activations are
 /// split once per product, a cost that the columns share. Measured on the network's shapes
-/// (2-core Xeon): 96 columns 0.84–1.02× the AVX-512 kernel's speed, 192 columns 1.11–1.44×,
-/// 288 and more 1.14–1.60×.
-pub const TILES_MIN_COLS: usize = 128;
+/// (2-core Xeon), product by product under rayon: 96 columns 0.84–1.02× the AVX-512 kernel's
+/// speed, 192 columns 1.11–1.44×, 288 and more 1.14–1.60×. On the native pool (decision 0009)
+/// moving the 96-wide layers to the tile unit too made the whole Swin-T step 3–6 % shorter.
+pub const TILES_MIN_COLS: usize = 96;
 
 #[derive(Debug, Clone)]
 enum Store {
@@ -1217,9 +1218,14 @@ mod tests {
             .collect();
         let gate = Linear::with_segments(w.clone(), None, 2 * d, n, d);
         assert_eq!(gate.weight.on_tiles(), isa() == Isa::Amx);
-        assert!(!Linear::new(w[..2 * d * 96].to_vec(), None, 2 * d, 96)
-            .weight
-            .on_tiles());
+        // The 96-wide layers of the first stage are the narrowest on the tile unit.
+        let at = |cols: usize| {
+            Linear::new(w[..2 * d * cols].to_vec(), None, 2 * d, cols)
+                .weight
+                .on_tiles()
+        };
+        assert_eq!(at(TILES_MIN_COLS), isa() == Isa::Amx);
+        assert!(!at(TILES_MIN_COLS - 32));
         assert_eq!(gate.weight.unpack(), w);
         let mut want = vec![0.0; m * n];
         gemm_with(
