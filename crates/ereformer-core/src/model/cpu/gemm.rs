@@ -5,8 +5,8 @@
 //! they can be compared on the network's real shapes (`benches/cpu_kernels.rs`): bluss'
 //! `matrixmultiply` and sarah-quinones' `gemm`, both called serially and parallelised here
 //! over row or column blocks on the native path's pool (or, for `matrixmultiply`, by its own
-//! thread tree when built with the `matmul-threading` feature). Both pick AVX-512 / AVX2+FMA kernels by run-time detection, so the binary
-//! runs on any x86-64.
+//! thread tree when built with the `matmul-threading` feature). Both pick AVX-512 / AVX2+FMA
+//! kernels by run-time detection, so the binary runs on any x86-64.
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
@@ -1250,7 +1250,7 @@ mod tests {
         // block inside the product, give exactly what a pass after (or before) it gives: on
         // f32 panels (n = 96) and, at level `amx`, on the tile unit (n = 160); with a row
         // stride wider than the output and ragged row blocks.
-        use super::super::kernels::bias_gelu_row;
+        use super::super::kernels::bias_gelu_rows;
         let (m, k) = (70, 64);
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i * 13) % 29) as f32 * 0.07 - 1.0)
@@ -1288,14 +1288,13 @@ mod tests {
             // C = GELU(A·W + b), and GELU(A·W) without a bias.
             let mut want = vec![0.0; m * n];
             layer.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
-            want.chunks_mut(n).for_each(|row| bias_gelu_row(row, &b));
+            bias_gelu_rows(&mut want, m, n, n, Some(&b));
             let mut got = vec![0.0; m * n];
             layer.forward_gelu(&a, m, k, &mut got);
             assert_eq!(want, got, "bias and GELU, n = {n}");
             let mut want = vec![0.0; m * n];
             plain.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
-            want.chunks_mut(n)
-                .for_each(|row| bias_gelu_row(row, &vec![0.0; n]));
+            bias_gelu_rows(&mut want, m, n, n, Some(&vec![0.0; n]));
             let mut got = vec![0.0; m * n];
             plain.forward_gelu(&a, m, k, &mut got);
             assert_eq!(want, got, "GELU without a bias, n = {n}");

@@ -156,15 +156,6 @@ pub fn phi(x: f32) -> f32 {
 }
 
 dispatch! {
-    /// `x ← x + b` for one row, then the GELU (fused FFN epilogue).
-    pub fn bias_gelu_row(x: &mut [f32], b: &[f32]) {
-        for (v, &bb) in x.iter_mut().zip(b) {
-            *v = gelu(*v + bb);
-        }
-    }
-}
-
-dispatch! {
     /// Layer norm of one row into `out` (biased variance, two passes).
     pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
         let n = x.len() as f32;
@@ -329,7 +320,7 @@ mod tests {
             .map(|i| ((i % 7) as f32 - 3.0) * 0.25)
             .collect();
         let mut y = x.clone();
-        bias_gelu_row(&mut y, &bias);
+        bias_gelu_rows(&mut y, 1, x.len(), x.len(), Some(&bias));
         for ((&a, &bb), &got) in x.iter().zip(&bias).zip(&y) {
             let v = (a + bb) as f64;
             let z = v / std::f64::consts::SQRT_2;
@@ -355,12 +346,12 @@ mod tests {
             );
         }
         let mut far = [-50.0f32, 50.0];
-        bias_gelu_row(&mut far, &[0.0, 0.0]);
+        bias_gelu_rows(&mut far, 1, 2, 2, Some(&[0.0, 0.0]));
         assert_eq!(far, [0.0, 50.0]);
         // Row lengths that are not multiples of 16.
         for len in [1, 15, 17, 33] {
             let mut row = vec![0.5f32; len];
-            bias_gelu_row(&mut row, &vec![0.0; len]);
+            bias_gelu_rows(&mut row, 1, len, len, Some(&vec![0.0; len]));
             assert!(row.iter().all(|&g| (g - gelu(0.5)).abs() < 1e-7));
         }
     }
@@ -369,7 +360,7 @@ mod tests {
     fn dispatched_kernels_agree_with_scalar() {
         let x: Vec<f32> = (0..100).map(|i| (i as f32 - 50.0) * 0.1).collect();
         let mut y = x.clone();
-        bias_gelu_row(&mut y, &vec![0.0; 100]);
+        bias_gelu_rows(&mut y, 1, 100, 100, Some(&vec![0.0; 100]));
         for (a, b) in x.iter().zip(&y) {
             assert!((gelu(*a) - b).abs() < 1e-6);
         }
