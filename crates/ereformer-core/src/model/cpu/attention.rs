@@ -541,6 +541,11 @@ unsafe fn logits_softmax_avx512<const KB: usize>(
         mask,
     } = *args;
     let vscale = _mm512_set1_ps(scale);
+    // The key columns of each block of 16 that lie inside the window.
+    let lanes: [__mmask16; KB] = std::array::from_fn(|q| {
+        let count = (m - (16 * q).min(m)).min(16);
+        ((1u32 << count) - 1) as __mmask16
+    });
     let mut i = 0;
     while i < m {
         let qp = [0, 1, 2, 3].map(|r| b.add((i + r).min(m - 1) * rs + q0));
@@ -555,21 +560,36 @@ unsafe fn logits_softmax_avx512<const KB: usize>(
                 }
             }
         }
+        // The softmax while the row is in registers: the key columns beyond m count as −∞ in
+        // the maximum and as 0 in the sum, and are stored as 0.
         for (r, acc) in acc.iter().enumerate().take(m - i) {
             let row = i + r;
-            let sp = s[row].as_mut_ptr();
-            for (q, &a) in acc.iter().enumerate() {
-                let lanes = (m - (16 * q).min(m)).min(16);
-                let lane_mask = ((1u32 << lanes) - 1) as __mmask16;
+            let mut v = [_mm512_setzero_ps(); KB];
+            let mut row_max = _mm512_set1_ps(f32::NEG_INFINITY);
+            for q in 0..KB {
                 let at = row * m + 16 * q;
-                let mut v = _mm512_mul_ps(a, vscale);
-                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(lane_mask, bh.as_ptr().add(at)));
+                let mut x = _mm512_mul_ps(acc[q], vscale);
+                x = _mm512_add_ps(x, _mm512_maskz_loadu_ps(lanes[q], bh.as_ptr().add(at)));
                 if let Some(mk) = mask {
-                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(lane_mask, mk.as_ptr().add(at)));
+                    x = _mm512_add_ps(x, _mm512_maskz_loadu_ps(lanes[q], mk.as_ptr().add(at)));
                 }
-                _mm512_storeu_ps(sp.add(16 * q), v);
+                v[q] = x;
+                row_max = _mm512_mask_max_ps(row_max, lanes[q], row_max, x);
             }
-            softmax_in_place(&mut s[row][..m]);
+            let row_max = _mm512_set1_ps(_mm512_reduce_max_ps(row_max));
+            let mut sum = _mm512_setzero_ps();
+            for x in v.iter_mut() {
+                *x = super::kernels::exp_avx512(_mm512_sub_ps(*x, row_max));
+            }
+            for (q, x) in v.iter_mut().enumerate() {
+                *x = _mm512_maskz_mov_ps(lanes[q], *x);
+                sum = _mm512_add_ps(sum, *x);
+            }
+            let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
+            let sp = s[row].as_mut_ptr();
+            for (q, &x) in v.iter().enumerate() {
+                _mm512_storeu_ps(sp.add(16 * q), _mm512_mul_ps(x, inv));
+            }
         }
         i += 4;
     }

@@ -62,6 +62,47 @@ pub fn exp(x: f32) -> f32 {
     y * scale
 }
 
+/// [`exp`] on sixteen lanes, operation for operation (and so bit for bit) the scalar version,
+/// for the AVX-512 kernels that keep their values in registers.
+///
+/// # Safety
+/// The CPU must have AVX-512 F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub unsafe fn exp_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let s = _mm512_set1_ps;
+    // `clamp` keeps a NaN: `max`/`min` return their second operand when either is NaN.
+    let x = _mm512_min_ps(s(88.0), _mm512_max_ps(s(-87.0), x));
+    let n = _mm512_add_ps(_mm512_mul_ps(x, s(std::f32::consts::LOG2_E)), s(0.5));
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(n);
+    let r = _mm512_add_ps(
+        _mm512_sub_ps(x, _mm512_mul_ps(n, s(0.693_359_4))),
+        _mm512_mul_ps(n, s(2.121_944_4e-4)),
+    );
+    let mut p = s(1.987_569_1e-4);
+    for c in [
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        5.000_000_1e-1,
+    ] {
+        p = _mm512_add_ps(_mm512_mul_ps(p, r), s(c));
+    }
+    let y = _mm512_add_ps(
+        _mm512_add_ps(_mm512_mul_ps(_mm512_mul_ps(p, r), r), r),
+        s(1.0),
+    );
+    let n_bits = _mm512_sub_epi32(
+        _mm512_castps_si512(_mm512_add_ps(n, s(12_582_912.0))),
+        _mm512_set1_epi32(0x4B40_0000),
+    );
+    let scale = _mm512_slli_epi32::<23>(_mm512_add_epi32(n_bits, _mm512_set1_epi32(127)));
+    _mm512_mul_ps(y, _mm512_castsi512_ps(scale))
+}
+
 /// `Σ f(x)` over eight partial sums: a sequential f32 sum does not vectorise (LLVM keeps the
 /// order of a strict floating-point reduction), eight independent lanes do.
 #[inline(always)]
@@ -275,6 +316,44 @@ mod tests {
             sum += term / (2 * n + 1) as f64;
         }
         sum * 2.0 / std::f64::consts::PI.sqrt()
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn vector_exp_is_the_scalar_one_bit_for_bit() {
+        if super::super::isa::detected() < super::super::isa::Isa::Avx512 {
+            return;
+        }
+        let mut xs: Vec<f32> = (0..4000).map(|i| -95.0 + i as f32 * 0.0471).collect();
+        xs.extend([
+            0.0,
+            -0.0,
+            88.0,
+            -87.0,
+            1e-30,
+            f32::NEG_INFINITY,
+            f32::INFINITY,
+            f32::NAN,
+        ]);
+        while xs.len() % 16 != 0 {
+            xs.push(0.25);
+        }
+        for lanes in xs.chunks(16) {
+            let mut got = [0.0f32; 16];
+            // SAFETY: AVX-512 was detected; both pointers cover 16 values.
+            unsafe {
+                use std::arch::x86_64::*;
+                let v = exp_avx512(_mm512_loadu_ps(lanes.as_ptr()));
+                _mm512_storeu_ps(got.as_mut_ptr(), v);
+            }
+            for (&x, &g) in lanes.iter().zip(&got) {
+                let want = exp(x);
+                assert!(
+                    g.to_bits() == want.to_bits() || (g.is_nan() && want.is_nan()),
+                    "exp({x}): {g} against {want}"
+                );
+            }
+        }
     }
 
     #[test]
