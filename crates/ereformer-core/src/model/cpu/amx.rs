@@ -794,58 +794,208 @@ pub fn gemm_rows(
     #[cfg(target_arch = "x86_64")]
     {
         let segments = len / tp.seg;
-        let chunks = segments * tp.seg_chunks;
         let first_chunk = (from / tp.seg) * tp.seg_chunks;
         let pairs = tp.panels / 2;
         let row_blocks = m.div_ceil(ROWS);
-        let a_len = chunks * 3 * ROWS * CHUNK;
         let cptr = super::gemm::SendPtr(c.as_mut_ptr());
         let run = |rb: usize, group: std::ops::Range<usize>| {
             let r0 = rb * ROWS;
             let rows = ROWS.min(m - r0);
             PACKED.with(|packed| {
-                let mut packed = packed.borrow_mut();
-                if packed.len() < a_len {
-                    packed.resize(a_len, 0);
-                }
-                let ct = cptr.get().wrapping_add(r0 * ldc);
-                // SAFETY: `available()` implies AVX-512F/BW and AVX512-BF16 (checked by `detect`) and
-                // the tile permission; `a` holds the rows (asserted above), `packed` the
-                // parts; the B offsets stay inside `tp.data` (a panel holds `tp.chunks`
-                // chunks, the product reads `first_chunk..first_chunk+chunks`);
-                // tasks write disjoint 32×32 tiles of C, full ones in place (inside `c`: rows
-                // `< m`, columns `< n`), edge ones through `edge`.
+                // SAFETY: `available()` was asserted; `a` holds the block's rows (asserted
+                // above); tasks write disjoint 32×32 tiles of C, rows `r0..r0 + rows < m`.
                 unsafe {
-                    pack_activations(
+                    row_block_product(
                         &a[r0 * lda..],
                         lda,
                         rows,
-                        tp.seg,
-                        tp.seg_chunks,
-                        segments,
-                        &mut packed,
-                    );
-                    configure();
-                    let a = packed.as_ptr();
-                    let kernel =
-                        |b0, b1, c, ldc_bytes, load| block(a, b0, b1, chunks, c, ldc_bytes, load);
-                    multiply_rows(
-                        kernel,
-                        a,
                         tp,
                         first_chunk,
+                        segments,
                         group,
-                        ct,
+                        cptr.get().wrapping_add(r0 * ldc),
                         ldc,
-                        rows,
                         accumulate,
                         epilogue,
-                    );
-                    release();
+                        &mut packed.borrow_mut(),
+                    )
                 }
             });
         };
         super::gemm::for_each_task(threads, 2 * m * n * len, row_blocks, pairs, 1, run);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    unreachable!("AMX is x86-64 only");
+}
+
+/// One task of a product: splits the block's `rows ≤ 32` rows of `a` (row stride `lda`,
+/// `segments` segments from the first column) into `packed` (grown as needed) and multiplies
+/// them by the panel pairs `pairs` of `tp` from chunk `first_chunk` on into the block's C rows
+/// at `c` (row stride `ldc`), with `epilogue` applied tile by tile.
+///
+/// # Safety
+/// [`available`] returned true; `a` holds `rows` rows of `segments · tp.seg` values at stride
+/// `lda`, `c` `rows` rows of `tp.n` values at stride `ldc` that nothing else accesses
+/// meanwhile; `first_chunk + segments · tp.seg_chunks ≤ tp.chunks`.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn row_block_product(
+    a: &[f32],
+    lda: usize,
+    rows: usize,
+    tp: &TilePanels,
+    first_chunk: usize,
+    segments: usize,
+    pairs: std::ops::Range<usize>,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    epilogue: Epilogue,
+    packed: &mut Vec<u16>,
+) {
+    let chunks = segments * tp.seg_chunks;
+    let a_len = chunks * 3 * ROWS * CHUNK;
+    if packed.len() < a_len {
+        packed.resize(a_len, 0);
+    }
+    pack_activations(a, lda, rows, tp.seg, tp.seg_chunks, segments, packed);
+    configure();
+    let a = packed.as_ptr();
+    let kernel = |b0, b1, c, ldc_bytes, load| block(a, b0, b1, chunks, c, ldc_bytes, load);
+    multiply_rows(
+        kernel,
+        a,
+        tp,
+        first_chunk,
+        pairs,
+        c,
+        ldc,
+        rows,
+        accumulate,
+        epilogue,
+    );
+    release();
+}
+
+/// A task's scratch for [`ffn_rows`]: its rows normalised, their hidden activations, and the
+/// split copies of both.
+#[derive(Default)]
+struct FfnScratch {
+    normed: Vec<f32>,
+    hidden: Vec<f32>,
+    packed_in: Vec<u16>,
+    packed_hidden: Vec<u16>,
+}
+
+thread_local! {
+    static FFN: RefCell<FfnScratch> = RefCell::new(FfnScratch::default());
+}
+
+/// The transformer FFN with its residual, `x ← x + fc2(GELU(fc1(LN(x))))`, on `m` rows of
+/// `x` (`fc1.k()` wide, contiguous), 32 rows a task from the layer norm to the residual:
+/// `norm(row, out)` normalises one row, `first`/`second` are fc1's GELU epilogue and fc2's
+/// accumulating one ([`Epilogue::BiasFirst`] or none).
+///
+/// Each step is the one the separate passes take (the same row function, splits, tile
+/// products and epilogues), so the result is theirs bit for bit; what goes is the traffic of
+/// the whole-layer buffers between them: the normalised rows, and the hidden activations
+/// written once and read back, four times the width of `x`, that a task now keeps in its cache.
+///
+/// # Panics
+/// When [`available`] is false, the shapes do not chain (`fc1`: `[c, h]`, `fc2`: `[h, c]`,
+/// one segment each), or `x` is shorter than `m` rows.
+#[allow(clippy::too_many_arguments)]
+pub fn ffn_rows(
+    x: &mut [f32],
+    m: usize,
+    norm: impl Fn(&[f32], &mut [f32]) + Sync,
+    fc1: &TilePanels,
+    first: Epilogue,
+    fc2: &TilePanels,
+    second: Epilogue,
+    threads: bool,
+) {
+    assert!(
+        available(),
+        "the AMX path needs AMX-BF16 and the OS's tile permission"
+    );
+    let (c, hd) = (fc1.k, fc1.n);
+    assert!(
+        fc2.k == hd && fc2.n == c && fc1.seg == c && fc2.seg == hd,
+        "an FFN of [{}, {}] (segments of {}) and [{}, {}] (segments of {})",
+        fc1.k,
+        fc1.n,
+        fc1.seg,
+        fc2.k,
+        fc2.n,
+        fc2.seg
+    );
+    assert!(
+        matches!(first, Epilogue::Gelu | Epilogue::BiasGelu(_))
+            && matches!(second, Epilogue::None | Epilogue::BiasFirst(_)),
+        "an FFN's epilogues are a GELU and an accumulation"
+    );
+    assert!(x.len() >= m * c, "{m} rows of {c} in {} values", x.len());
+    if m == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        let xptr = super::gemm::SendPtr(x.as_mut_ptr());
+        let run = |rb: usize| {
+            let r0 = rb * ROWS;
+            let rows = ROWS.min(m - r0);
+            FFN.with(|scratch| {
+                let scratch = &mut *scratch.borrow_mut();
+                // SAFETY: this task alone reads and writes rows `r0..r0 + rows` of `x`
+                // (inside it: asserted above).
+                let xr =
+                    unsafe { std::slice::from_raw_parts_mut(xptr.get().add(r0 * c), rows * c) };
+                scratch.normed.resize(rows * c, 0.0);
+                for (row, out) in xr.chunks(c).zip(scratch.normed.chunks_mut(c)) {
+                    norm(row, out);
+                }
+                scratch.hidden.resize(rows * hd, 0.0);
+                // SAFETY: `available()` was asserted; the scratch rows hold `rows` rows of `c`
+                // and `hd` values, `xr` `rows` rows of `c`; the panels chain (asserted).
+                unsafe {
+                    row_block_product(
+                        &scratch.normed,
+                        c,
+                        rows,
+                        fc1,
+                        0,
+                        1,
+                        0..fc1.panels / 2,
+                        scratch.hidden.as_mut_ptr(),
+                        hd,
+                        false,
+                        first,
+                        &mut scratch.packed_in,
+                    );
+                    row_block_product(
+                        &scratch.hidden,
+                        hd,
+                        rows,
+                        fc2,
+                        0,
+                        1,
+                        0..fc2.panels / 2,
+                        xr.as_mut_ptr(),
+                        c,
+                        true,
+                        second,
+                        &mut scratch.packed_hidden,
+                    );
+                }
+            });
+        };
+        let blocks = m.div_ceil(ROWS);
+        if threads && blocks > 1 {
+            super::threads::for_each(blocks, run);
+        } else {
+            (0..blocks).for_each(run);
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("AMX is x86-64 only");
@@ -1140,6 +1290,75 @@ mod tests {
         ] {
             for accumulate in [false, true] {
                 check(m, k, n, seg, from, len, accumulate);
+            }
+        }
+    }
+
+    #[test]
+    fn fused_ffn_is_the_separate_passes_bit_for_bit() {
+        if !available() {
+            eprintln!("skipped: this CPU or OS offers no AMX-BF16 (the AVX-512 path runs instead)");
+            return;
+        }
+        // A ragged last block, a block below one tile, widths not multiples of a chunk; with
+        // and without biases; on the pool and serially.
+        for (m, c, hd, biases) in [
+            (100, 96, 384, true),
+            (7, 40, 72, false),
+            (65, 64, 256, true),
+        ] {
+            let w1 = pseudo_random(c * hd, 5);
+            let w2 = pseudo_random(hd * c, 6);
+            let (b1, b2) = (pseudo_random(hd, 7), pseudo_random(c, 8));
+            let (fc1, fc2) = (
+                TilePanels::new(&w1, c, hd, c),
+                TilePanels::new(&w2, hd, c, hd),
+            );
+            let (first, second) = if biases {
+                (Epilogue::BiasGelu(&b1), Epilogue::BiasFirst(&b2))
+            } else {
+                (Epilogue::Gelu, Epilogue::None)
+            };
+            let (gamma, beta) = (pseudo_random(c, 9), pseudo_random(c, 10));
+            let norm = |row: &[f32], out: &mut [f32]| {
+                super::super::kernels::layer_norm_row(row, &gamma, &beta, 1e-5, out)
+            };
+            let x: Vec<f32> = pseudo_random(m * c, 11).iter().map(|v| v * 3.0).collect();
+            // The separate passes: LN of every row, fc1 with its GELU, fc2 into x.
+            let mut want = x.clone();
+            let mut normed = vec![0.0; m * c];
+            for (row, out) in x.chunks(c).zip(normed.chunks_mut(c)) {
+                norm(row, out);
+            }
+            let mut hidden = vec![0.0; m * hd];
+            gemm_rows(
+                &normed,
+                c,
+                m,
+                &fc1,
+                0,
+                c,
+                &mut hidden,
+                hd,
+                false,
+                first,
+                true,
+            );
+            gemm_rows(
+                &hidden, hd, m, &fc2, 0, hd, &mut want, c, true, second, true,
+            );
+            for threads in [true, false] {
+                let mut got = x.clone();
+                ffn_rows(&mut got, m, norm, &fc1, first, &fc2, second, threads);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(g, w)| g.to_bits() == w.to_bits());
+                assert!(
+                    same,
+                    "{m} rows of {c} → {hd}, biases {biases}, threads {threads}"
+                );
+                assert_ne!(got, x, "the FFN added nothing");
             }
         }
     }

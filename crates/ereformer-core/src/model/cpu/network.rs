@@ -861,8 +861,31 @@ thread_local! {
     static GATHER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+/// Row blocks a worker needs before the FFN runs as one product chain per 32-row block
+/// ([`super::amx::ffn_rows`]); with fewer, the separate products' column split keeps the
+/// cores busier. 8 (≥ 512 rows on 2 threads) fuses the FFNs of the first two scales; 4 or 1
+/// measured no better.
+const FUSED_FFN_BLOCKS_PER_WORKER: usize = 8;
+
 /// `x ← x + fc2(GELU(fc1(LN(x))))` on `ws.x`.
 fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
+    let fused = rows >= 32 * FUSED_FFN_BLOCKS_PER_WORKER * threads::current_num_threads();
+    if let (true, Some(fc1), Some(fc2)) = (fused, f.fc1.weight.tiles(), f.fc2.weight.tiles()) {
+        let first = match &f.fc1.bias {
+            None => Epilogue::Gelu,
+            Some(b) => Epilogue::BiasGelu(b),
+        };
+        let second = f
+            .fc2
+            .bias
+            .as_deref()
+            .map_or(Epilogue::None, Epilogue::BiasFirst);
+        let normalise = |row: &[f32], out: &mut [f32]| {
+            layer_norm_row(row, &norm.gamma, &norm.beta, norm.eps, out)
+        };
+        super::amx::ffn_rows(&mut ws.x, rows, normalise, fc1, first, fc2, second, true);
+        return;
+    }
     let t = buf(&mut ws.t2, rows * c);
     layer_norm_parallel(&ws.x, t, rows, c, &norm.gamma, &norm.beta, norm.eps);
     let hd = f.fc1.d_out;
