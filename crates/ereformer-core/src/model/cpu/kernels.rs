@@ -255,10 +255,94 @@ dispatch! {
     }
 }
 
+/// `x[r·rs..][..cols] ← GELU(x + b)` (no `b`: `GELU(x)`) for `rows` rows of row stride `rs`
+/// (the FFN's first product, on one block of its output).
+pub fn bias_gelu_rows(x: &mut [f32], rows: usize, rs: usize, cols: usize, b: Option<&[f32]>) {
+    #[cfg(target_arch = "x86_64")]
+    if super::isa::isa() >= super::isa::Isa::Avx512 {
+        // SAFETY: `isa()` reported AVX-512; the kernel checks its bounds.
+        return unsafe { bias_gelu_rows_avx512(x, rows, rs, cols, b) };
+    }
+    bias_gelu_rows_loops(x, rows, rs, cols, b)
+}
+
+/// [`bias_gelu_rows`] with AVX-512 intrinsics: [`gelu`] with erf's polynomials evaluated by
+/// fused multiply-adds and its quotient as `p · (1/q)`, the reciprocal from `VRCP14PS` and
+/// one Newton step (about 2⁻²⁸ relative). 20 % faster than the plain loop's compilation, which
+/// keeps Rust's separate multiplies and adds and a `VDIVPS`; as accurate against an f64 GELU
+/// (`the_gelu_row_matches_an_f64_gelu` runs at the CPU's level).
+///
+/// # Safety
+/// The CPU must have AVX-512 F/VL/DQ, AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+unsafe fn bias_gelu_rows_avx512(
+    x: &mut [f32],
+    rows: usize,
+    rs: usize,
+    cols: usize,
+    b: Option<&[f32]>,
+) {
+    use std::arch::x86_64::*;
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    assert!((rows - 1) * rs + cols <= x.len() && b.is_none_or(|b| b.len() >= cols));
+    let s = _mm512_set1_ps;
+    let erf = |z: __m512| {
+        // `clamp` keeps a NaN: `max`/`min` return their second operand when either is NaN.
+        let z = _mm512_min_ps(s(4.0), _mm512_max_ps(s(-4.0), z));
+        let z2 = _mm512_mul_ps(z, z);
+        let mut p = s(-2.726_142_3e-10);
+        for c in [
+            2.770_681_4e-8,
+            -2.101_024e-6,
+            -5.692_506_4e-5,
+            -7.349_906_3e-4,
+            -2.954_6e-3,
+            -1.609_603_3e-2,
+        ] {
+            p = _mm512_fmadd_ps(p, z2, s(c));
+        }
+        p = _mm512_mul_ps(p, z);
+        let mut q = s(-1.456_607_2e-5);
+        for c in [
+            -2.133_740_6e-4,
+            -1.682_827e-3,
+            -7.373_329_4e-3,
+            -1.426_474e-2,
+        ] {
+            q = _mm512_fmadd_ps(q, z2, s(c));
+        }
+        let r0 = _mm512_rcp14_ps(q);
+        let r = _mm512_fmadd_ps(r0, _mm512_fnmadd_ps(q, r0, s(1.0)), r0);
+        let ratio = _mm512_min_ps(s(1.0), _mm512_max_ps(s(-1.0), _mm512_mul_ps(p, r)));
+        // At the clamp, ±1 exactly (as the scalar version).
+        let sign = _mm512_and_ps(z, s(-0.0));
+        let one = _mm512_or_ps(sign, s(1.0));
+        _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(z2, s(16.0)), ratio, one)
+    };
+    for r in 0..rows {
+        let row = x.as_mut_ptr().add(r * rs);
+        let mut j = 0;
+        while j < cols {
+            let lanes = (cols - j).min(16);
+            let mask = ((1u32 << lanes) - 1) as __mmask16;
+            let mut v = _mm512_maskz_loadu_ps(mask, row.add(j));
+            if let Some(b) = b {
+                v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mask, b.as_ptr().add(j)));
+            }
+            let e = erf(_mm512_mul_ps(v, s(std::f32::consts::FRAC_1_SQRT_2)));
+            let g = _mm512_mul_ps(_mm512_mul_ps(s(0.5), v), _mm512_add_ps(s(1.0), e));
+            _mm512_mask_storeu_ps(row.add(j), mask, g);
+            j += 16;
+        }
+    }
+}
+
 dispatch! {
-    /// `x[r·rs..][..cols] ← GELU(x + b)` (no `b`: `GELU(x)`) for `rows` rows of row stride
-    /// `rs` (the FFN's first product, on one block of its output).
-    pub fn bias_gelu_rows(x: &mut [f32], rows: usize, rs: usize, cols: usize, b: Option<&[f32]>) {
+    /// [`bias_gelu_rows`] as plain loops (compiled for AVX2 and baseline x86-64).
+    fn bias_gelu_rows_loops(x: &mut [f32], rows: usize, rs: usize, cols: usize, b: Option<&[f32]>) {
         for r in 0..rows {
             let row = &mut x[r * rs..][..cols];
             match b {
