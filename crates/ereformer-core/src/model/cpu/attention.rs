@@ -710,8 +710,6 @@ fn attention_impl(
     windows_per_batch: usize,
     specialised: bool,
 ) {
-    let d = c / heads;
-    let scale = (d as f32).powf(-0.5);
     let rs = 3 * c;
     threads::for_each_chunk_mut(&mut out[..total_windows * m * c], m * c, |w, o| {
         let base = &qkv[w * m * rs..(w + 1) * m * rs];
@@ -719,37 +717,70 @@ fn attention_impl(
             let wi = w % windows_per_batch;
             &mk[wi * m * m..(wi + 1) * m * m]
         });
-        if specialised && d == 32 && m <= MP {
-            return window_heads_d32(base, o, m, c, heads, scale, bias, mask);
+        attend_one(base, o, m, c, heads, bias, mask, specialised);
+    });
+}
+
+/// Softmax attention of all heads of one window, on the calling thread: `base` holds the
+/// window's `m` rows of `[q | k | v]` (`3c` wide), `o` gets its `m` rows of `c`; `bias` is
+/// `[heads, m, m]`, `mask` the window's `[m, m]` shift mask.
+#[allow(clippy::too_many_arguments)]
+pub fn window_attention_one(
+    base: &[f32],
+    o: &mut [f32],
+    m: usize,
+    c: usize,
+    heads: usize,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+) {
+    attend_one(base, o, m, c, heads, bias, mask, true)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn attend_one(
+    base: &[f32],
+    o: &mut [f32],
+    m: usize,
+    c: usize,
+    heads: usize,
+    bias: &[f32],
+    mask: Option<&[f32]>,
+    specialised: bool,
+) {
+    let d = c / heads;
+    let scale = (d as f32).powf(-0.5);
+    let rs = 3 * c;
+    if specialised && d == 32 && m <= MP {
+        return window_heads_d32(base, o, m, c, heads, scale, bias, mask);
+    }
+    LOGITS.with(|cell| {
+        let mut logits = cell.borrow_mut();
+        if logits.len() < m * m {
+            logits.resize(m * m, 0.0);
         }
-        LOGITS.with(|cell| {
-            let mut logits = cell.borrow_mut();
-            if logits.len() < m * m {
-                logits.resize(m * m, 0.0);
-            }
-            let logits = &mut logits[..m * m];
-            for h in 0..heads {
-                let q = Mat::rm(&base[h * d..], m, d, rs);
-                let kt = Mat::tr(&base[c + h * d..], d, m, rs);
-                gemm_serial(q, kt, logits, m, false);
-                let bh = &bias[h * m * m..(h + 1) * m * m];
-                match mask {
-                    Some(mk) => {
-                        for ((l, &b), &mv) in logits.iter_mut().zip(bh).zip(mk) {
-                            *l = *l * scale + b + mv;
-                        }
-                    }
-                    None => {
-                        for (l, &b) in logits.iter_mut().zip(bh) {
-                            *l = *l * scale + b;
-                        }
+        let logits = &mut logits[..m * m];
+        for h in 0..heads {
+            let q = Mat::rm(&base[h * d..], m, d, rs);
+            let kt = Mat::tr(&base[c + h * d..], d, m, rs);
+            gemm_serial(q, kt, logits, m, false);
+            let bh = &bias[h * m * m..(h + 1) * m * m];
+            match mask {
+                Some(mk) => {
+                    for ((l, &b), &mv) in logits.iter_mut().zip(bh).zip(mk) {
+                        *l = *l * scale + b + mv;
                     }
                 }
-                logits.chunks_mut(m).for_each(softmax_row);
-                let v = Mat::rm(&base[2 * c + h * d..], m, d, rs);
-                gemm_serial(Mat::rm(logits, m, m, m), v, &mut o[h * d..], c, false);
+                None => {
+                    for (l, &b) in logits.iter_mut().zip(bh) {
+                        *l = *l * scale + b;
+                    }
+                }
             }
-        });
+            logits.chunks_mut(m).for_each(softmax_row);
+            let v = Mat::rm(&base[2 * c + h * d..], m, d, rs);
+            gemm_serial(Mat::rm(logits, m, m, m), v, &mut o[h * d..], c, false);
+        }
     });
 }
 

@@ -480,6 +480,10 @@ impl CpuNetwork {
             blk.qkv.forward(t, n, c, rows);
             let fill = blk.qkv.bias_or_zero();
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
+        } else if let Some(group) = fused_window_group(blk, batch, win) {
+            window_block_fused(blk, batch, win, &mut ws.x, None, group);
+            ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
+            return;
         } else {
             let t = buf(&mut ws.t, s * c);
             win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
@@ -522,6 +526,11 @@ impl CpuNetwork {
             let mut fill = blk.qkv.bias_or_zero();
             fill.extend(kv.bias_or_zero());
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
+        } else if let Some(group) = fused_window_group(blk, batch, win) {
+            let cross = Some((&ws.outs[scale][..], kv, norm_kv));
+            window_block_fused(blk, batch, win, &mut ws.x, cross, group);
+            ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
+            return;
         } else {
             let t = buf(&mut ws.t, s * c);
             win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
@@ -861,6 +870,143 @@ thread_local! {
     static GATHER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
+/// A task's scratch for [`window_block_fused`]: its slots' normalised rows (queries, and the
+/// keys' and values' source in a CASC block), `[q | k | v]`, the attention output and its
+/// projection.
+#[derive(Default)]
+struct WindowScratch {
+    t: Vec<f32>,
+    tk: Vec<f32>,
+    qkv: Vec<f32>,
+    o: Vec<f32>,
+    a: Vec<f32>,
+}
+
+thread_local! {
+    static WINDOW_GROUP: std::cell::RefCell<WindowScratch> =
+        std::cell::RefCell::new(WindowScratch::default());
+}
+
+/// Windows a task of [`window_block_fused`] takes, when the block runs that way: its layers
+/// on the tile unit and at least three groups a worker. Among groups of 1–8 windows the one
+/// whose slots waste the least of their 32-row product blocks (5 windows of 49 slots: 245 of
+/// 256 rows), the larger on a tie.
+fn fused_window_group(blk: &Block, batch: usize, win: &CpuWindows) -> Option<usize> {
+    let on_tiles = blk.qkv.weight.on_tiles()
+        && blk.proj.weight.on_tiles()
+        && blk
+            .cross
+            .as_ref()
+            .is_none_or(|(kv, _)| kv.weight.on_tiles());
+    if !on_tiles {
+        return None;
+    }
+    let m = win.window * win.window;
+    let windows = batch * win.windows;
+    let workers = threads::current_num_threads();
+    (1..=8)
+        .filter(|&g| windows.div_ceil(g) >= 3 * workers)
+        .min_by_key(|&g| {
+            let rows = g * m;
+            // Wasted rows per 1,000 (then the larger group).
+            (
+                (rows.next_multiple_of(32) - rows) * 1000 / rows,
+                usize::MAX - g,
+            )
+        })
+}
+
+/// `x + W-MSA(LN1(x))` (with `cross = (source, kv, its LN)` the CASC block's cross-attention,
+/// keys and values from the source) on `x` in place, a group of `group` windows a task from
+/// the gather to the residual: LN into the windows, the qkv (and kv) products, the attention,
+/// `proj`, and the add back onto the windows' tokens, all in the task's cache.
+///
+/// Each step is the separate passes' (the same row norm, tile products, which treat every
+/// row alike, attention kernel and add), so the result is theirs bit for bit; what goes is
+/// the whole-layer `[q | k | v]`, attention and projection buffers and their traffic.
+fn window_block_fused(
+    blk: &Block,
+    batch: usize,
+    win: &CpuWindows,
+    x: &mut [f32],
+    cross: Option<(&[f32], &super::gemm::Linear, &LnParams)>,
+    group: usize,
+) {
+    let c = blk.dim;
+    let m = win.window * win.window;
+    let (n, slots) = (win.grid.tokens(), win.slots());
+    let total = batch * win.windows;
+    assert!(
+        x.len() >= batch * n * c,
+        "{batch}×{n} tokens of {c} in {}",
+        x.len()
+    );
+    // The token row of a slot (over the batch), or None for a padded slot.
+    let token_row = |s: usize| match win.partition[s % slots] {
+        super::attention::PAD => None,
+        t => Some((s / slots) * n + t as usize),
+    };
+    let xptr = super::gemm::SendPtr(x.as_mut_ptr());
+    let task = |gi: usize| {
+        let (w0, w1) = (gi * group, ((gi + 1) * group).min(total));
+        let rows = (w1 - w0) * m;
+        WINDOW_GROUP.with(|cell| {
+            let sc = &mut *cell.borrow_mut();
+            // SAFETY: every token has exactly one slot, so the tasks' token rows are disjoint;
+            // this task alone reads and then writes the rows of its slots' tokens (inside `x`,
+            // asserted above).
+            let x_row =
+                |r: usize| unsafe { std::slice::from_raw_parts_mut(xptr.get().add(r * c), c) };
+            let gather_norm = |src: Option<&[f32]>, ln: &LnParams, out: &mut Vec<f32>| {
+                out.resize(rows * c, 0.0);
+                for (i, row) in out.chunks_mut(c).enumerate() {
+                    match token_row(w0 * m + i) {
+                        Some(r) => {
+                            let src = src.map_or(&*x_row(r), |s| &s[r * c..][..c]);
+                            layer_norm_row(src, &ln.gamma, &ln.beta, ln.eps, row)
+                        }
+                        None => row.fill(0.0),
+                    }
+                }
+            };
+            gather_norm(None, &blk.norm1, &mut sc.t);
+            sc.qkv.resize(rows * 3 * c, 0.0);
+            match cross {
+                None => blk.qkv.forward(&sc.t, rows, c, &mut sc.qkv),
+                Some((source, kv, norm_kv)) => {
+                    gather_norm(Some(source), norm_kv, &mut sc.tk);
+                    blk.qkv
+                        .forward_to(&sc.t, rows, c, &mut sc.qkv, 3 * c, false);
+                    kv.forward_to(&sc.tk, rows, c, &mut sc.qkv[c..], 3 * c, false);
+                }
+            }
+            sc.o.resize(rows * c, 0.0);
+            for w in w0..w1 {
+                let wi = w % win.windows;
+                let mask = win.mask.as_deref().map(|mk| &mk[wi * m * m..][..m * m]);
+                let at = w - w0;
+                super::attention::window_attention_one(
+                    &sc.qkv[at * m * 3 * c..][..m * 3 * c],
+                    &mut sc.o[at * m * c..][..m * c],
+                    m,
+                    c,
+                    blk.heads,
+                    &blk.bias,
+                    mask,
+                );
+            }
+            sc.a.resize(rows * c, 0.0);
+            blk.proj.forward(&sc.o, rows, c, &mut sc.a);
+            for (i, a) in sc.a.chunks(c).enumerate() {
+                if let Some(r) = token_row(w0 * m + i) {
+                    super::kernels::add_assign(x_row(r), a);
+                }
+            }
+        });
+    };
+    threads::for_each(total.div_ceil(group), task);
+}
+
 /// Row blocks a worker needs before the FFN runs as one product chain per 32-row block
 /// ([`super::amx::ffn_rows`]); with fewer, the separate products' column split keeps the
 /// cores busier. 8 (≥ 512 rows on 2 threads) fuses the FFNs of the first two scales; 4 or 1
@@ -932,4 +1078,109 @@ fn resize_pos_embed(pos: &[f32], g: usize, grid: Grid, c: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::cpu::attention::expand_bias;
+    use crate::model::cpu::gemm::Linear;
+
+    fn values(count: usize, seed: usize) -> Vec<f32> {
+        (0..count)
+            .map(|i| (((i * 7919 + seed * 104_729) % 1000) as f32 * 1e-3 - 0.5) * 0.4)
+            .collect()
+    }
+
+    fn norm(c: usize, seed: usize) -> LnParams {
+        LnParams {
+            gamma: values(c, seed).iter().map(|v| 1.0 + v).collect(),
+            beta: values(c, seed + 1),
+            eps: 1e-5,
+        }
+    }
+
+    fn linear(d_in: usize, d_out: usize, seed: usize) -> Linear {
+        Linear::new(
+            values(d_in * d_out, seed),
+            Some(values(d_out, seed + 1)),
+            d_in,
+            d_out,
+        )
+    }
+
+    #[test]
+    fn fused_window_block_is_the_separate_passes_bit_for_bit() {
+        // 96 channels in 3 heads of 32 (the specialised kernel, and the tile unit where the
+        // CPU has one), a 19×30 grid: padded windows, shifted and not; self- and
+        // cross-attention; groups that do and do not divide the windows.
+        let (c, heads, ws, batch) = (96, 3, 7, 2);
+        let grid = Grid { h: 19, w: 30 };
+        let table = values((2 * ws - 1) * (2 * ws - 1) * heads, 40);
+        for (shift, cross, group) in [(3, false, 5), (0, false, 2), (3, true, 3), (0, true, 1)] {
+            let win = CpuWindows::new(grid, ws, shift);
+            let kv = cross.then(|| (linear(c, 2 * c, 30), norm(c, 32)));
+            let blk = Block {
+                dim: c,
+                heads,
+                shifted: shift > 0,
+                norm1: norm(c, 1),
+                qkv: linear(c, if cross { c } else { 3 * c }, 3),
+                cross: kv,
+                proj: linear(c, c, 5),
+                bias: expand_bias(&table, heads, ws),
+                norm2: norm(c, 7),
+                ffn: Ffn {
+                    fc1: linear(c, 4 * c, 9),
+                    fc2: linear(4 * c, c, 11),
+                },
+            };
+            let n = batch * grid.tokens();
+            let x = values(n * c, 20);
+            let source = values(n * c, 21);
+            // The separate passes (as `swin_block` / `cross_block` and `attend_and_project`).
+            let s = batch * win.slots();
+            let m = ws * ws;
+            let mut t = vec![0.0; s * c];
+            win.gather_norm(&x, batch, c, &blk.norm1, &mut t);
+            let mut qkv = vec![0.0; s * 3 * c];
+            match &blk.cross {
+                None => blk.qkv.forward(&t, s, c, &mut qkv),
+                Some((kv, norm_kv)) => {
+                    let mut tk = vec![0.0; s * c];
+                    win.gather_norm(&source, batch, c, norm_kv, &mut tk);
+                    blk.qkv.forward_to(&t, s, c, &mut qkv, 3 * c, false);
+                    kv.forward_to(&tk, s, c, &mut qkv[c..], 3 * c, false);
+                }
+            }
+            let mut o = vec![0.0; s * c];
+            let mask = win.mask.as_deref();
+            let windows = batch * win.windows;
+            window_attention(
+                &qkv,
+                &mut o,
+                windows,
+                m,
+                c,
+                heads,
+                &blk.bias,
+                mask,
+                win.windows,
+            );
+            let mut a = vec![0.0; s * c];
+            blk.proj.forward(&o, s, c, &mut a);
+            let mut want = x.clone();
+            win.scatter_add(&a, batch, c, &mut want);
+
+            let mut got = x.clone();
+            let kv_source = blk.cross.as_ref().map(|(kv, ln)| (&source[..], kv, ln));
+            threads::install(|| window_block_fused(&blk, batch, &win, &mut got, kv_source, group));
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(g, w)| g.to_bits() == w.to_bits());
+            assert!(same, "shift {shift}, cross {cross:?}, group {group}");
+            assert_ne!(got, x, "the block added nothing");
+        }
+    }
 }
