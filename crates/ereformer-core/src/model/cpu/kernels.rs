@@ -196,9 +196,70 @@ pub fn phi(x: f32) -> f32 {
     }
 }
 
+/// Layer norm of one row into `out` (biased variance, two passes).
+pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if super::isa::isa() >= super::isa::Isa::Avx512 {
+        // SAFETY: `isa()` reported AVX-512; the kernel checks its bounds.
+        return unsafe { layer_norm_row_avx512(x, gamma, beta, eps, out) };
+    }
+    layer_norm_row_loops(x, gamma, beta, eps, out)
+}
+
+/// [`layer_norm_row`] with AVX-512 intrinsics: each pass over the row sums into two 16-lane
+/// accumulators, so that a row of 96 is three dependent adds a pass instead of the plain
+/// loop's twelve (its eight-lane sum is one chain of adds, latency-bound on rows this short).
+/// The normalisation itself is the plain loop's arithmetic.
+///
+/// # Safety
+/// The CPU must have AVX-512 F/VL/DQ, AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+unsafe fn layer_norm_row_avx512(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let c = x.len();
+    assert!(gamma.len() >= c && beta.len() >= c && out.len() >= c);
+    let lanes = |j: usize| (((1u32 << (c - j).min(16)) - 1) as __mmask16, j);
+    let load = |j: usize| {
+        let (mask, j) = lanes(j);
+        _mm512_maskz_loadu_ps(mask, x.as_ptr().add(j))
+    };
+    // Σ f(x) over 16-lane blocks, alternating two accumulators; masked lanes add 0.
+    let sum = |f: &dyn Fn(__m512, __mmask16) -> __m512| {
+        let (mut a, mut b) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+        let mut j = 0;
+        while j < c {
+            a = _mm512_add_ps(a, f(load(j), lanes(j).0));
+            j += 16;
+            if j < c {
+                b = _mm512_add_ps(b, f(load(j), lanes(j).0));
+                j += 16;
+            }
+        }
+        _mm512_reduce_add_ps(_mm512_add_ps(a, b))
+    };
+    let n = c as f32;
+    let mean = sum(&|v, _| v) / n;
+    let vmean = _mm512_set1_ps(mean);
+    let var = sum(&|v, mask| {
+        let d = _mm512_maskz_sub_ps(mask, v, vmean);
+        _mm512_mul_ps(d, d)
+    }) / n;
+    let inv = _mm512_set1_ps(1.0 / (var + eps).sqrt());
+    let mut j = 0;
+    while j < c {
+        let (mask, _) = lanes(j);
+        let g = _mm512_maskz_loadu_ps(mask, gamma.as_ptr().add(j));
+        let b = _mm512_maskz_loadu_ps(mask, beta.as_ptr().add(j));
+        let y = _mm512_mul_ps(_mm512_mul_ps(_mm512_sub_ps(load(j), vmean), inv), g);
+        _mm512_mask_storeu_ps(out.as_mut_ptr().add(j), mask, _mm512_add_ps(y, b));
+        j += 16;
+    }
+}
+
 dispatch! {
-    /// Layer norm of one row into `out` (biased variance, two passes).
-    pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
+    /// [`layer_norm_row`] as plain loops (compiled for AVX2 and baseline x86-64).
+    fn layer_norm_row_loops(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
         let n = x.len() as f32;
         let mean = sum_lanes(x, |v| v) / n;
         let var = sum_lanes(x, |v| (v - mean) * (v - mean)) / n;
@@ -516,6 +577,33 @@ mod tests {
             let mut row = vec![0.5f32; len];
             bias_gelu_rows(&mut row, 1, len, len, Some(&vec![0.0; len]));
             assert!(row.iter().all(|&g| (g - gelu(0.5)).abs() < 1e-7));
+        }
+    }
+
+    #[test]
+    fn layer_norm_matches_an_f64_one_at_every_width() {
+        // At the level this CPU runs; widths below, at and between 16-lane blocks.
+        for c in [1, 5, 16, 17, 40, 96, 100, 384, 768] {
+            let x: Vec<f32> = (0..c)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.13 + 4.0)
+                .collect();
+            let gamma: Vec<f32> = (0..c).map(|i| 1.0 + (i % 7) as f32 * 0.1).collect();
+            let beta: Vec<f32> = (0..c).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect();
+            let mut out = vec![f32::NAN; c + 3];
+            layer_norm_row(&x, &gamma, &beta, 1e-5, &mut out[..c]);
+            let mean = x.iter().map(|&v| v as f64).sum::<f64>() / c as f64;
+            let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / c as f64;
+            for i in 0..c {
+                let want =
+                    (x[i] as f64 - mean) / (var + 1e-5).sqrt() * gamma[i] as f64 + beta[i] as f64;
+                let err = (out[i] as f64 - want).abs();
+                assert!(
+                    err < 2e-6 * want.abs().max(1.0),
+                    "width {c}, {i}: {} against {want}",
+                    out[i]
+                );
+            }
+            assert!(out[c..].iter().all(|v| v.is_nan()), "wrote past the row");
         }
     }
 
