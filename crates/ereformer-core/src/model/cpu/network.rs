@@ -999,29 +999,71 @@ fn window_block_fused(
     threads::for_each(total.div_ceil(group), task);
 }
 
-/// Row blocks a worker needs before the FFN runs as one product chain per 32-row block
-/// ([`super::amx::ffn_rows`]); with fewer, the separate products' column split keeps the
-/// cores busier. 8 (≥ 512 rows on 2 threads) fuses the FFNs of the first two scales; 4 or 1
-/// measured no better.
-const FUSED_FFN_BLOCKS_PER_WORKER: usize = 8;
+/// Rows of one task of [`ffn_fused`]: two of the vector kernels' 48-row blocks.
+const FFN_GROUP_ROWS: usize = 96;
 
-/// `x ← x + fc2(GELU(fc1(LN(x))))` on `ws.x`.
+/// Rows a worker needs before the FFN runs as one chain of products a task; with fewer, the
+/// separate products' column split keeps the cores busier. 256 (≥ 512 rows on 2 threads)
+/// fuses the FFNs of the first two scales; 128 or 32 measured no better on the tile unit.
+const FUSED_FFN_ROWS_PER_WORKER: usize = 256;
+
+/// A task's scratch for [`ffn_fused`]: its rows normalised and their hidden activations.
+#[derive(Default)]
+struct FfnScratch {
+    normed: Vec<f32>,
+    hidden: Vec<f32>,
+}
+
+thread_local! {
+    static FFN: std::cell::RefCell<FfnScratch> = std::cell::RefCell::new(FfnScratch::default());
+}
+
+/// `x ← x + fc2(GELU(fc1(LN(x))))` on `rows` rows of `x`, [`FFN_GROUP_ROWS`] rows a task from
+/// the layer norm to the residual, the hidden activations (four times the width of `x`) in
+/// the task's cache instead of a whole-layer buffer written once and read back.
+///
+/// Each step is the separate passes' (the same row norm, products, which treat every row
+/// alike, and epilogues), so the result is theirs bit for bit. At the AVX-512 level the
+/// Swin-T step at 256×336 measured 0.968–0.989× the separate passes (2-core Xeon, 5 rounds).
+fn ffn_fused(norm: &LnParams, f: &Ffn, x: &mut [f32], rows: usize, c: usize) {
+    let hd = f.fc1.d_out;
+    threads::for_each_chunk_mut(&mut x[..rows * c], FFN_GROUP_ROWS * c, |_, xr| {
+        FFN.with(|cell| {
+            let sc = &mut *cell.borrow_mut();
+            let n = xr.len() / c;
+            sc.normed.resize(n * c, 0.0);
+            for (row, out) in xr.chunks(c).zip(sc.normed.chunks_mut(c)) {
+                layer_norm_row(row, &norm.gamma, &norm.beta, norm.eps, out);
+            }
+            sc.hidden.resize(n * hd, 0.0);
+            f.fc1.forward_gelu(&sc.normed, n, c, &mut sc.hidden);
+            f.fc2.forward_to(&sc.hidden, n, hd, xr, c, true);
+        });
+    });
+}
+
+/// `x ← x + fc2(GELU(fc1(LN(x))))` on `ws.x`: with enough rows as one chain of products a
+/// task, on the tile unit [`super::amx::ffn_rows`] (32 rows a task; [`ffn_fused`] measured
+/// about 1.5 % slower there), else [`ffn_fused`].
 fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
-    let fused = rows >= 32 * FUSED_FFN_BLOCKS_PER_WORKER * threads::current_num_threads();
-    if let (true, Some(fc1), Some(fc2)) = (fused, f.fc1.weight.tiles(), f.fc2.weight.tiles()) {
-        let first = match &f.fc1.bias {
-            None => Epilogue::Gelu,
-            Some(b) => Epilogue::BiasGelu(b),
-        };
-        let second = f
-            .fc2
-            .bias
-            .as_deref()
-            .map_or(Epilogue::None, Epilogue::BiasFirst);
-        let normalise = |row: &[f32], out: &mut [f32]| {
-            layer_norm_row(row, &norm.gamma, &norm.beta, norm.eps, out)
-        };
-        super::amx::ffn_rows(&mut ws.x, rows, normalise, fc1, first, fc2, second, true);
+    if rows >= FUSED_FFN_ROWS_PER_WORKER * threads::current_num_threads() {
+        if let (Some(fc1), Some(fc2)) = (f.fc1.weight.tiles(), f.fc2.weight.tiles()) {
+            let first = match &f.fc1.bias {
+                None => Epilogue::Gelu,
+                Some(b) => Epilogue::BiasGelu(b),
+            };
+            let second = f
+                .fc2
+                .bias
+                .as_deref()
+                .map_or(Epilogue::None, Epilogue::BiasFirst);
+            let normalise = |row: &[f32], out: &mut [f32]| {
+                layer_norm_row(row, &norm.gamma, &norm.beta, norm.eps, out)
+            };
+            super::amx::ffn_rows(&mut ws.x, rows, normalise, fc1, first, fc2, second, true);
+        } else {
+            ffn_fused(norm, f, &mut ws.x, rows, c);
+        }
         return;
     }
     let t = buf(&mut ws.t2, rows * c);
@@ -1099,6 +1141,35 @@ mod tests {
             d_in,
             d_out,
         )
+    }
+
+    #[test]
+    fn fused_ffn_is_the_separate_passes_bit_for_bit() {
+        // A ragged last group; with and without biases; widths on the tile unit (where the CPU
+        // has one) and below it.
+        for (rows, c, hd, biases) in [(250, 96, 384, true), (100, 40, 160, false)] {
+            let bias = |n: usize, seed: usize| biases.then(|| values(n, seed));
+            let f = Ffn {
+                fc1: Linear::new(values(c * hd, 1), bias(hd, 2), c, hd),
+                fc2: Linear::new(values(hd * c, 3), bias(c, 4), hd, c),
+            };
+            let ln = norm(c, 5);
+            let x = values(rows * c, 6);
+            let mut normed = vec![0.0; rows * c];
+            layer_norm_parallel(&x, &mut normed, rows, c, &ln.gamma, &ln.beta, ln.eps);
+            let mut hidden = vec![0.0; rows * hd];
+            f.fc1.forward_gelu(&normed, rows, c, &mut hidden);
+            let mut want = x.clone();
+            f.fc2.forward_to(&hidden, rows, hd, &mut want, c, true);
+            let mut got = x.clone();
+            threads::install(|| ffn_fused(&ln, &f, &mut got, rows, c));
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(g, w)| g.to_bits() == w.to_bits());
+            assert!(same, "{rows} rows of {c} → {hd}, biases {biases}");
+            assert_ne!(got, x, "the FFN added nothing");
+        }
     }
 
     #[test]
