@@ -130,6 +130,16 @@ impl CpuWindows {
         self.for_each_token(win, batch, c, x, super::kernels::add_assign);
     }
 
+    /// The token row (over the batch, `b · N + token`) of slot `s` (`b · slots + slot`), or
+    /// `None` for a padded slot.
+    pub fn token_row(&self, s: usize) -> Option<usize> {
+        let slots = self.slots();
+        match self.partition[s % slots] {
+            PAD => None,
+            t => Some((s / slots) * self.grid.tokens() + t as usize),
+        }
+    }
+
     /// `f(out[b, slot], tokens[b, token(slot)])` for every slot, `None` for a padded one (rows
     /// `width` wide), in parallel.
     fn for_each_slot(
@@ -140,19 +150,14 @@ impl CpuWindows {
         out: &mut [f32],
         f: impl Fn(&mut [f32], Option<&[f32]>) + Sync,
     ) {
-        let n = self.grid.tokens();
-        let slots = self.slots();
         threads::for_each_chunk_mut(
-            &mut out[..batch * slots * width],
+            &mut out[..batch * self.slots() * width],
             width * 64,
             |chunk, rows| {
                 for (i, row) in rows.chunks_mut(width).enumerate() {
-                    let s = chunk * 64 + i;
-                    let (b, slot) = (s / slots, s % slots);
-                    let src = match self.partition[slot] {
-                        PAD => None,
-                        t => Some(&tokens[(b * n + t as usize) * width..][..width]),
-                    };
+                    let src = self
+                        .token_row(chunk * 64 + i)
+                        .map(|r| &tokens[r * width..][..width]);
                     f(row, src);
                 }
             },
@@ -717,7 +722,11 @@ fn attention_impl(
             let wi = w % windows_per_batch;
             &mk[wi * m * m..(wi + 1) * m * m]
         });
-        attend_one(base, o, m, c, heads, bias, mask, specialised);
+        if specialised {
+            window_attention_one(base, o, m, c, heads, bias, mask)
+        } else {
+            attend_with_gemms(base, o, m, c, heads, bias, mask)
+        }
     });
 }
 
@@ -734,11 +743,16 @@ pub fn window_attention_one(
     bias: &[f32],
     mask: Option<&[f32]>,
 ) {
-    attend_one(base, o, m, c, heads, bias, mask, true)
+    let d = c / heads;
+    if d == 32 && m <= MP {
+        let scale = (d as f32).powf(-0.5);
+        return window_heads_d32(base, o, m, c, heads, scale, bias, mask);
+    }
+    attend_with_gemms(base, o, m, c, heads, bias, mask)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn attend_one(
+/// [`window_attention_one`] through general serial GEMMs (any head width and window size).
+fn attend_with_gemms(
     base: &[f32],
     o: &mut [f32],
     m: usize,
@@ -746,14 +760,10 @@ fn attend_one(
     heads: usize,
     bias: &[f32],
     mask: Option<&[f32]>,
-    specialised: bool,
 ) {
     let d = c / heads;
     let scale = (d as f32).powf(-0.5);
     let rs = 3 * c;
-    if specialised && d == 32 && m <= MP {
-        return window_heads_d32(base, o, m, c, heads, scale, bias, mask);
-    }
     LOGITS.with(|cell| {
         let mut logits = cell.borrow_mut();
         if logits.len() < m * m {

@@ -1050,20 +1050,17 @@ impl Linear {
         rsy: usize,
         accumulate: bool,
     ) {
-        let epilogue = match (&self.bias, accumulate) {
-            (None, _) => Epilogue::None,
-            (Some(b), false) => Epilogue::Bias(b),
-            (Some(b), true) => Epilogue::BiasFirst(b),
+        let epilogue = if accumulate {
+            self.accumulating_epilogue()
+        } else {
+            self.bias_epilogue()
         };
         self.forward_cols(x, rows, rsx, y, rsy, accumulate, 0, self.d_in, epilogue);
     }
 
     /// `y = GELU(x·W + b)` (row stride `d_out`): the FFN's first layer.
     pub fn forward_gelu(&self, x: &[f32], rows: usize, rsx: usize, y: &mut [f32]) {
-        let epilogue = match &self.bias {
-            None => Epilogue::Gelu,
-            Some(b) => Epilogue::BiasGelu(b),
-        };
+        let epilogue = self.gelu_epilogue();
         self.forward_cols(x, rows, rsx, y, self.d_out, false, 0, self.d_in, epilogue);
     }
 
@@ -1101,6 +1098,21 @@ impl Linear {
     /// The bias as an epilogue (`Epilogue::None` without one).
     pub fn bias_epilogue(&self) -> Epilogue<'_> {
         self.bias.as_deref().map_or(Epilogue::None, Epilogue::Bias)
+    }
+
+    /// The layer's bias followed by the GELU ([`Linear::forward_gelu`]).
+    pub fn gelu_epilogue(&self) -> Epilogue<'_> {
+        self.bias
+            .as_deref()
+            .map_or(Epilogue::Gelu, Epilogue::BiasGelu)
+    }
+
+    /// The layer's bias added to C before the product accumulates onto it
+    /// ([`Linear::forward_to`] with `accumulate`).
+    pub fn accumulating_epilogue(&self) -> Epilogue<'_> {
+        self.bias
+            .as_deref()
+            .map_or(Epilogue::None, Epilogue::BiasFirst)
     }
 
     /// The layer's output for an input of zeros: its bias, or zeros without one.

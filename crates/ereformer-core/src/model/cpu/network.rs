@@ -480,17 +480,16 @@ impl CpuNetwork {
             blk.qkv.forward(t, n, c, rows);
             let fill = blk.qkv.bias_or_zero();
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
+            self.attend_and_project(blk, batch, win, ws);
         } else if let Some(group) = fused_window_group(batch, win) {
             window_block_fused(blk, batch, win, &mut ws.x, None, group);
-            ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
-            return;
         } else {
             let t = buf(&mut ws.t, s * c);
             win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
             blk.qkv.forward(t, s, c, qkv);
+            self.attend_and_project(blk, batch, win, ws);
         }
-        self.attend_and_project(blk, batch, win, ws);
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
     }
 
@@ -526,11 +525,10 @@ impl CpuNetwork {
             let mut fill = blk.qkv.bias_or_zero();
             fill.extend(kv.bias_or_zero());
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
+            self.attend_and_project(blk, batch, win, ws);
         } else if let Some(group) = fused_window_group(batch, win) {
             let cross = Some((&ws.outs[scale][..], kv, norm_kv));
             window_block_fused(blk, batch, win, &mut ws.x, cross, group);
-            ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
-            return;
         } else {
             let t = buf(&mut ws.t, s * c);
             win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
@@ -539,8 +537,8 @@ impl CpuNetwork {
             let qkv = buf(&mut ws.qkv, s * 3 * c);
             blk.qkv.forward_to(t, s, c, qkv, 3 * c, false);
             kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, false);
+            self.attend_and_project(blk, batch, win, ws);
         }
-        self.attend_and_project(blk, batch, win, ws);
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
     }
 
@@ -926,18 +924,13 @@ fn window_block_fused(
 ) {
     let c = blk.dim;
     let m = win.window * win.window;
-    let (n, slots) = (win.grid.tokens(), win.slots());
+    let n = win.grid.tokens();
     let total = batch * win.windows;
     assert!(
         x.len() >= batch * n * c,
         "{batch}×{n} tokens of {c} in {}",
         x.len()
     );
-    // The token row of a slot (over the batch), or None for a padded slot.
-    let token_row = |s: usize| match win.partition[s % slots] {
-        super::attention::PAD => None,
-        t => Some((s / slots) * n + t as usize),
-    };
     let xptr = super::gemm::SendPtr(x.as_mut_ptr());
     let task = |gi: usize| {
         let (w0, w1) = (gi * group, ((gi + 1) * group).min(total));
@@ -952,7 +945,7 @@ fn window_block_fused(
             let gather_norm = |src: Option<&[f32]>, ln: &LnParams, out: &mut Vec<f32>| {
                 out.resize(rows * c, 0.0);
                 for (i, row) in out.chunks_mut(c).enumerate() {
-                    match token_row(w0 * m + i) {
+                    match win.token_row(w0 * m + i) {
                         Some(r) => {
                             let src = src.map_or(&*x_row(r), |s| &s[r * c..][..c]);
                             layer_norm_row(src, &ln.gamma, &ln.beta, ln.eps, row)
@@ -990,7 +983,7 @@ fn window_block_fused(
             sc.a.resize(rows * c, 0.0);
             blk.proj.forward(&sc.o, rows, c, &mut sc.a);
             for (i, a) in sc.a.chunks(c).enumerate() {
-                if let Some(r) = token_row(w0 * m + i) {
+                if let Some(r) = win.token_row(w0 * m + i) {
                     super::kernels::add_assign(x_row(r), a);
                 }
             }
@@ -1048,15 +1041,7 @@ fn ffn_fused(norm: &LnParams, f: &Ffn, x: &mut [f32], rows: usize, c: usize) {
 fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
     if rows >= FUSED_FFN_ROWS_PER_WORKER * threads::current_num_threads() {
         if let (Some(fc1), Some(fc2)) = (f.fc1.weight.tiles(), f.fc2.weight.tiles()) {
-            let first = match &f.fc1.bias {
-                None => Epilogue::Gelu,
-                Some(b) => Epilogue::BiasGelu(b),
-            };
-            let second = f
-                .fc2
-                .bias
-                .as_deref()
-                .map_or(Epilogue::None, Epilogue::BiasFirst);
+            let (first, second) = (f.fc1.gelu_epilogue(), f.fc2.accumulating_epilogue());
             let normalise = |row: &[f32], out: &mut [f32]| {
                 layer_norm_row(row, &norm.gamma, &norm.beta, norm.eps, out)
             };
@@ -1134,6 +1119,10 @@ mod tests {
         }
     }
 
+    fn bitwise_equal(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
+
     fn linear(d_in: usize, d_out: usize, seed: usize) -> Linear {
         Linear::new(
             values(d_in * d_out, seed),
@@ -1163,11 +1152,10 @@ mod tests {
             f.fc2.forward_to(&hidden, rows, hd, &mut want, c, true);
             let mut got = x.clone();
             threads::install(|| ffn_fused(&ln, &f, &mut got, rows, c));
-            let same = got
-                .iter()
-                .zip(&want)
-                .all(|(g, w)| g.to_bits() == w.to_bits());
-            assert!(same, "{rows} rows of {c} → {hd}, biases {biases}");
+            assert!(
+                bitwise_equal(&got, &want),
+                "{rows} rows of {c} → {hd}, biases {biases}"
+            );
             assert_ne!(got, x, "the FFN added nothing");
         }
     }
@@ -1238,11 +1226,10 @@ mod tests {
             let mut got = x.clone();
             let kv_source = blk.cross.as_ref().map(|(kv, ln)| (&source[..], kv, ln));
             threads::install(|| window_block_fused(&blk, batch, &win, &mut got, kv_source, group));
-            let same = got
-                .iter()
-                .zip(&want)
-                .all(|(g, w)| g.to_bits() == w.to_bits());
-            assert!(same, "shift {shift}, cross {cross:?}, group {group}");
+            assert!(
+                bitwise_equal(&got, &want),
+                "shift {shift}, cross {cross:?}, group {group}"
+            );
             assert_ne!(got, x, "the block added nothing");
         }
     }
