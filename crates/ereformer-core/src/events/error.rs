@@ -15,6 +15,10 @@ event_array_msgs/EventArray (event_array_msgs/msg/EventArray), dvs_msgs/EventArr
 /// Supported payload encodings of `EventPacket.encoding` (spec §2.3).
 pub const SUPPORTED_ENCODINGS: &str = "evt3, libcaer_cmp, libcaer, mono, trigger";
 
+/// The recording formats [`crate::events::open_recording`] detects, as listed in errors.
+pub const SUPPORTED_FORMATS: &str = "MCAP, rosbag2 folders (sqlite3 .db3 or split MCAP), ROS 1 \
+bag 2.0, Prophesee RAW (EVT 2.0, 2.1, 3.0) and DAT, iniVation AEDAT 4, HDF5 (DSEC and MVSEC layouts)";
+
 /// Supported channel message encodings (spec §1.5).
 pub const SUPPORTED_MESSAGE_ENCODINGS: &str = "cdr, ros1";
 
@@ -154,6 +158,22 @@ pub enum EventsError {
         #[source]
         source: DecodeError,
     },
+
+    /// The file's content matches none of the formats the engine reads.
+    #[error("{file}: not a recording this engine reads ({reason}); formats read: {SUPPORTED_FORMATS}")]
+    UnknownFormat { file: PathBuf, reason: String },
+
+    /// Damage or an unsupported variant inside a non-MCAP format (a RAW header, an AEDAT4
+    /// packet, a bag record, an HDF5 object...). `kind` is the stable name [`Self::kind`]
+    /// returns; `offset` is the file offset of the offending structure.
+    #[error("{file}: {format}, offset {offset}: {message}")]
+    Format {
+        file: PathBuf,
+        format: &'static str,
+        kind: &'static str,
+        offset: u64,
+        message: String,
+    },
 }
 
 /// A message or payload that cannot be decoded. Carries byte positions inside the message;
@@ -205,6 +225,8 @@ impl EventsError {
             EventsError::UnsupportedEncoding { .. } => "unsupported_encoding",
             EventsError::BigEndian { .. } => "big_endian",
             EventsError::Message { .. } => "corrupt_message",
+            EventsError::UnknownFormat { .. } => "unknown_format",
+            EventsError::Format { kind, .. } => kind,
         }
     }
 
@@ -221,7 +243,8 @@ impl EventsError {
             | EventsError::ChunkRecords { offset, .. }
             | EventsError::UnsupportedEncoding { offset, .. }
             | EventsError::BigEndian { offset, .. }
-            | EventsError::Message { offset, .. } => Some(*offset),
+            | EventsError::Message { offset, .. }
+            | EventsError::Format { offset, .. } => Some(*offset),
             _ => None,
         }
     }

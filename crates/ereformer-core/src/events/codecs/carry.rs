@@ -56,6 +56,21 @@ impl<const N: usize> Carry<N> {
         Ok(())
     }
 
+    /// Where no partial word is pending: records `bytes` as fed, keeps its incomplete tail, and
+    /// returns the message position of its first byte (the caller decodes its whole words).
+    #[inline(always)]
+    pub fn take_whole(&mut self, bytes: &[u8]) -> Option<usize> {
+        if self.len != 0 {
+            return None;
+        }
+        let before = self.fed;
+        self.fed += bytes.len();
+        let tail = bytes.chunks_exact(N).remainder();
+        self.buf[..tail.len()].copy_from_slice(tail);
+        self.len = tail.len();
+        Some(before)
+    }
+
     /// Starts a new message: a partial word left over is dropped (the spec ignores it).
     pub fn clear(&mut self) {
         self.len = 0;

@@ -122,6 +122,14 @@ impl PayloadDecoder for Evt3Decoder {
     }
 
     fn feed(&mut self, bytes: &[u8], sink: &mut EventSink) -> Result<(), DecodeError> {
+        if let Some(base) = self.carry.take_whole(bytes) {
+            // No partial word pending: a plain loop, into which the compiler inlines `word`
+            // (through the carry's closure it did not, which cost a third of the speed).
+            for (i, w) in bytes.chunks_exact(2).enumerate() {
+                self.word(u16::from_le_bytes([w[0], w[1]]), base + 2 * i, sink)?;
+            }
+            return Ok(());
+        }
         let mut carry = self.carry;
         let res = carry.words(bytes, |w, at| self.word(u16::from_le_bytes(w), at, sink));
         self.carry = carry;
