@@ -4,8 +4,23 @@ mod commands;
 
 use clap::{Parser, Subcommand};
 
+/// The recording formats every command that takes a recording reads, one command each.
+pub const FORMATS_HELP: &str = "\
+Recordings (told apart by their content, not their names):
+  MCAP (ROS 1 or ROS 2 event messages)    ereformer infer drive.mcap -w W -o depth.mcap
+  rosbag2 folder (sqlite3 .db3 or split MCAP), or a lone .db3
+                                          ereformer infer rosbag2_2024_05_01/ -w W -o depth.mcap
+  ROS 1 bag 2.0 (MVSEC's .bag)            ereformer infer outdoor_day1.bag --topic /davis/left/events -w W -o depth.mcap
+  Prophesee RAW (EVT 2.0, 2.1, 3.0)       ereformer infer recording.raw -w W -o depth.mcap
+  Prophesee DAT (CD events)               ereformer infer recording_td.dat -w W -o depth.mcap
+  iniVation AEDAT 4                       ereformer infer dvSave.aedat4 -w W -o depth.mcap
+  HDF5, DSEC layout (events/x,y,p,t)      ereformer infer events.h5 --sensor-size 640x480 -w W -o depth.mcap
+  HDF5, MVSEC layout (davis/left/events)  ereformer infer outdoor_day1_data.hdf5 --sensor-size 346x260 -w W -o depth.mcap
+Depth for eval, train and ground-truth previews: a depth sensor_msgs/Image topic of an MCAP, ROS 1
+bag or rosbag2 recording, or MVSEC's NAME_gt.hdf5 (found beside NAME_data.hdf5).";
+
 #[derive(Parser)]
-#[command(name = "ereformer", version, about, long_about = None)]
+#[command(name = "ereformer", version, about, long_about = None, after_help = FORMATS_HELP)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -211,8 +211,8 @@ fn two_event_topics_need_a_name() {
         .iter()
         .map(|t| {
             (
-                t.topic.as_str(),
-                t.messages,
+                t.topic.as_deref().unwrap_or(""),
+                t.messages.unwrap_or(0),
                 t.events.as_ref().map(|e| e.events),
             )
         })

@@ -109,12 +109,17 @@ fn events_look_like_a_sensor_and_readers_accept_them() {
             .info
             .topics
             .iter()
-            .find(|t| t.topic == "/davis/left/events")
+            .find(|t| t.topic.as_deref() == Some("/davis/left/events"))
             .unwrap();
         let counts = topic.events.as_ref().unwrap();
         assert_eq!(counts.events, summary.events);
         assert_eq!((counts.width, counts.height), (Some(48), Some(36)));
-        let names: Vec<_> = info.info.topics.iter().map(|t| t.topic.as_str()).collect();
+        let names: Vec<_> = info
+            .info
+            .topics
+            .iter()
+            .filter_map(|t| t.topic.as_deref())
+            .collect();
         for t in ["/davis/left/depth_image_raw", "/davis/left/pose"] {
             assert!(names.contains(&t), "{names:?}");
         }

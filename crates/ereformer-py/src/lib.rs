@@ -25,7 +25,7 @@ use ereformer_core::depth::DepthNormalization;
 use ereformer_core::engine::{Engine, EngineError, LoadOptions};
 use ereformer_core::eval::{EmptyMask, EvalConfig, EvalError, Evaluator, Units};
 use ereformer_core::events::{
-    file_info as core_file_info, Event, EventReader, EventsError, InfoOptions, ReaderOptions,
+    file_info as core_file_info, Event, EventsError, InfoOptions, ReaderOptions, Recording,
 };
 use ereformer_core::model::RecurrentState;
 use ereformer_core::output::{DepthUnits, OutputConfig, OutputError, OutputFormat};
@@ -520,11 +520,11 @@ impl NativeState {
 // ---------------------------------------------------------------------------------------------
 // Reading events
 
-/// Iterates over an MCAP recording's events in chunks of about `chunk_events` events, each
-/// returned as `(t, x, y, p)` arrays.
+/// Iterates over a recording's events (any supported format) in chunks of about
+/// `chunk_events` events, each returned as `(t, x, y, p)` arrays.
 #[pyclass(module = "ereformer._ereformer")]
 struct NativeEventReader {
-    reader: Option<Box<EventReader<std::io::BufReader<std::fs::File>>>>,
+    reader: Option<Box<Recording>>,
     chunk_events: usize,
     pending: Vec<Event>,
     done: bool,
@@ -533,16 +533,24 @@ struct NativeEventReader {
 #[pymethods]
 impl NativeEventReader {
     #[new]
-    #[pyo3(signature = (path, topic=None, chunk_events=1_000_000, lenient=false))]
+    #[pyo3(signature = (path, topic=None, chunk_events=1_000_000, lenient=false, sensor_size=None))]
     fn new(
         py: Python<'_>,
         path: PathBuf,
         topic: Option<String>,
         chunk_events: usize,
         lenient: bool,
+        sensor_size: Option<(u32, u32)>,
     ) -> PyResult<Self> {
         let reader = compute(py, move || {
-            Ok(EventReader::open(&path, ReaderOptions { topic, lenient })?)
+            Ok(Recording::open(
+                &path,
+                ReaderOptions {
+                    topic,
+                    lenient,
+                    sensor_size,
+                },
+            )?)
         })?;
         Ok(Self {
             reader: Some(Box::new(reader)),
@@ -552,12 +560,22 @@ impl NativeEventReader {
         })
     }
 
+    /// The topic read; `None` for single-stream files (RAW, DAT, AEDAT4, HDF5).
     #[getter]
     fn topic(&self) -> Option<String> {
-        self.reader.as_ref().map(|r| r.topic().topic.clone())
+        self.reader
+            .as_ref()
+            .and_then(|r| r.topic_name().map(str::to_owned))
     }
 
-    /// `(width, height)` declared by the messages, or `None`.
+    /// The detected format's name (`mcap`, `rosbag2`, `ros1_bag`, `prophesee_raw`, ...).
+    #[getter]
+    fn format(&self) -> Option<&'static str> {
+        self.reader.as_ref().map(|r| r.format().name())
+    }
+
+    /// `(width, height)` declared by the messages or the file, else the one given, else
+    /// derived from the events.
     fn sensor_size(&mut self, py: Python<'_>) -> PyResult<Option<(u32, u32)>> {
         let Some(r) = self.reader.as_mut() else {
             return Ok(None);
@@ -977,7 +995,8 @@ impl NativeStream {
 #[pyo3(signature = (engine, input, output, format=None, units=None, topic=None, bin_us=50_000,
     bin_events=None, representation="frame", swap_colors=false, crop=None, resize=None,
     clip_distance=80.0, reg_factor=3.70378, start_us=None, end_us=None, reset_gap_us=1_000_000,
-    max_bins=None, preview=false, side_by_side=false, lenient=false, force=false, progress=None))]
+    max_bins=None, preview=false, side_by_side=false, lenient=false, force=false, progress=None,
+    sensor_size=None))]
 #[allow(clippy::too_many_arguments)]
 fn infer(
     py: Python<'_>,
@@ -1004,6 +1023,7 @@ fn infer(
     lenient: bool,
     force: bool,
     progress: Option<Py<PyAny>>,
+    sensor_size: Option<(u32, u32)>,
 ) -> PyResult<String> {
     let bad = |m: String| pyo3::exceptions::PyValueError::new_err(m);
     let format = match format {
@@ -1047,6 +1067,7 @@ fn infer(
     let mut config = InferConfig::new(out);
     config.topic = topic;
     config.lenient = lenient;
+    config.sensor_size = sensor_size;
     config.binning = match bin_events {
         Some(n) => BinningMode::Count { n },
         None => BinningMode::Duration { us: bin_us },

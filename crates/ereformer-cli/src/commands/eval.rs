@@ -22,10 +22,13 @@ pub enum UnitsArg {
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Predictions: a folder of .npy maps, or an .mcap file.
+    /// Predictions: a folder of .npy maps, or a recording with a depth topic (what `infer`
+    /// writes as MCAP).
     #[arg(long)]
     pred: PathBuf,
-    /// Ground truth: a folder of .npy maps, or an .mcap file (e.g. MVSEC's depth topic).
+    /// Ground truth: a folder of .npy maps, or a recording with depth: an MCAP, ROS 1 bag or
+    /// rosbag2 recording with a depth image topic (e.g. MVSEC's
+    /// /davis/left/depth_image_raw), or MVSEC's NAME_gt.hdf5 (NAME_data.hdf5 finds it).
     #[arg(long)]
     target: PathBuf,
     /// Units of .npy maps (MCAP depth is always metres).
@@ -70,11 +73,14 @@ pub struct EvalArgs {
     target_topic: Option<String>,
 }
 
-fn is_mcap(path: &Path) -> bool {
-    path.is_file()
-        && path
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+/// A recording with depth (MCAP, ROS 1 bag, rosbag2 folder, MVSEC HDF5) rather than a folder
+/// of `.npy` maps: told by content, as every command tells formats.
+fn is_recording(path: &Path) -> bool {
+    ereformer_core::events::detect_format(path).is_ok()
+        || (path.is_file()
+            && path
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("mcap")))
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
@@ -123,7 +129,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             bail!("{flag} {}: no such file or folder", path.display());
         }
     }
-    let metrics = match (is_mcap(&args.pred), is_mcap(&args.target)) {
+    let metrics = match (is_recording(&args.pred), is_recording(&args.target)) {
         (true, true) => {
             if !(args.tolerance_ms >= 0.0 && args.tolerance_ms.is_finite()) {
                 bail!(
@@ -178,7 +184,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
             })?
         }
         _ => bail!(
-            "--pred {} and --target {} must both be folders of .npy maps or both be .mcap files",
+            "--pred {} and --target {} must both be folders of .npy maps or both be recordings with \
+             depth (MCAP, ROS 1 bag, rosbag2 folder, MVSEC _gt.hdf5)",
             args.pred.display(),
             args.target.display()
         ),

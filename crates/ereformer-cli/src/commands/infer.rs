@@ -44,9 +44,10 @@ pub enum UnitsArg {
 /// get alone; `-o` is then a folder holding `<input stem>.mcap` (or `<input stem>/` folders),
 /// `<stem>_w000...` for windows.
 #[derive(Debug, Args)]
-#[command(after_long_help = BATCH_HELP)]
+#[command(after_help = crate::FORMATS_HELP, after_long_help = format!("{}\n\n{BATCH_HELP}", crate::FORMATS_HELP))]
 pub struct InferArgs {
-    /// Event recordings (MCAP; ROS 1 or ROS 2 event messages); several run as one batch.
+    /// Event recordings, any supported format (see `ereformer info --help`); several run as
+    /// one batch.
     #[arg(required = true, num_args = 1..)]
     pub inputs: Vec<PathBuf>,
     #[command(flatten)]
@@ -128,6 +129,11 @@ pub struct InferArgs {
     /// Skip damaged chunks (counted and reported) instead of stopping.
     #[arg(long)]
     pub lenient: bool,
+    /// Sensor size for files that do not state one (old Prophesee RAW headers, DSEC and MVSEC
+    /// HDF5); without it the size is taken from the largest event coordinates. A size the
+    /// file states always wins.
+    #[arg(long, value_name = "WxH", value_parser = super::simulate::parse_resolution)]
+    pub sensor_size: Option<(u32, u32)>,
     /// Replace an existing output.
     #[arg(long)]
     pub force: bool,
@@ -329,6 +335,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let mut config = InferConfig::new(output);
     config.topic = args.topic.clone();
     config.lenient = args.lenient;
+    config.sensor_size = args.sensor_size;
     config.binning = match args.bin_events {
         Some(0) => bail!("--bin-events must be at least 1"),
         Some(n) => BinningMode::Count { n },

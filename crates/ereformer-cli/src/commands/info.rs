@@ -8,10 +8,14 @@ use anyhow::Context;
 use ereformer_core::events::{file_info, FileInfo, InfoOptions};
 
 #[derive(clap::Args, Debug)]
+#[command(after_help = crate::FORMATS_HELP)]
 pub struct InfoArgs {
-    /// MCAP recording.
+    /// A recording: MCAP, a rosbag2 folder (or its .db3), a ROS 1 .bag, Prophesee .raw
+    /// (EVT 2.0, 2.1, 3.0) or .dat, AEDAT 4 (.aedat4), HDF5 (DSEC or MVSEC layout). The format
+    /// is told from the content, not the name.
     pub file: PathBuf,
-    /// Report only this topic.
+    /// Report only this topic (for single-stream files: the AEDAT4 stream, or the MVSEC
+    /// camera `davis/right`).
     #[arg(long)]
     pub topic: Option<String>,
     /// Print JSON instead of a table.
@@ -52,20 +56,41 @@ fn opt<T: std::fmt::Display>(v: &Option<T>) -> String {
 }
 
 fn table(info: &FileInfo) -> String {
-    let mut out = format!("{}\n", info.file);
+    let mut out = format!(
+        "{}  ({})\n",
+        info.file,
+        info.format.unwrap_or("unknown format")
+    );
     for t in &info.topics {
-        out += &format!(
-            "  {}  [{} / {}{}]  {} messages\n",
-            t.topic,
-            t.schema,
-            t.message_encoding,
-            if t.schema_encoding.is_empty() {
-                String::new()
-            } else {
-                format!(", schema {}", t.schema_encoding)
-            },
-            t.messages
-        );
+        match (&t.topic, t.messages) {
+            (Some(topic), messages) => {
+                out += &format!(
+                    "  {}  [{} / {}{}]  {} messages\n",
+                    topic,
+                    t.schema,
+                    t.message_encoding,
+                    if t.schema_encoding.is_empty() {
+                        String::new()
+                    } else {
+                        format!(", schema {}", t.schema_encoding)
+                    },
+                    messages.unwrap_or(0)
+                );
+            }
+            (None, _) => {
+                out += &format!(
+                    "  events{}  [{}]\n",
+                    t.stream
+                        .as_ref()
+                        .map(|s| format!(" of stream {s}"))
+                        .unwrap_or_default(),
+                    t.schema
+                );
+            }
+        }
+        for s in &t.skipped {
+            out += &format!("    skipped {} {} packets\n", s.count, s.kind);
+        }
         if let Some(e) = &t.events {
             out += &format!(
                 "    encoding {}  sensor {}x{}  frame_id {}\n",

@@ -1,5 +1,6 @@
-//! `ereformer train`: train the network on MCAP recordings with an event topic and a depth
-//! topic, with the reference's recipe (`ereformer_core::train`).
+//! `ereformer train`: train the network on recordings with events and ground-truth depth (any
+//! format with depth: MCAP, ROS 1 bags, rosbag2 folders, MVSEC's HDF5 pairs), with the
+//! reference's recipe (`ereformer_core::train`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -20,7 +21,9 @@ use super::{DeviceArg, ShapeArgs};
 /// Train EReFormer on recordings with events and ground-truth depth (e.g. from `simulate`).
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// Training recordings (MCAP with an event topic and a sensor_msgs/Image depth topic).
+    /// Training recordings with events and depth: MCAP, ROS 1 bag or rosbag2 recordings with an
+    /// event topic and a sensor_msgs/Image depth topic (MVSEC's bags), or MVSEC's
+    /// NAME_data.hdf5 with NAME_gt.hdf5 beside it.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// Validation recordings, run whole with the state carried, on the centre crop.

@@ -7,17 +7,19 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::Read;
+use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use mcap::records::Record;
-use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader};
 use ndarray::{Array2, ArrayD, Ix2};
 use ndarray_npy::ReadNpyExt;
 
 use super::{EvalConfig, EvalError, Evaluator, Metrics, Units};
 use crate::depth::image_msg::{decode_cdr, decode_ros1, ImageMsg};
 use crate::depth::DepthNormalization;
+use crate::events::containers::MessageContainer;
+use crate::events::formats::hdf5::{self, MvsecDepth};
+use crate::events::mcap_reader::{McapItem, McapReader, Warning};
+use crate::events::recording::{detect_format, open_container, RecordingFormat};
 
 /// Reads one depth map: float32 or float64, `[H, W]` or `[1, H, W]` (how `test.py` saves it).
 pub fn read_npy_map(path: &Path) -> Result<Array2<f32>, EvalError> {
@@ -148,15 +150,22 @@ struct ChannelInfo {
     encoding: String,
 }
 
-/// A front-to-back MCAP message stream over a file, built on the crate's sans-io reader.
+/// Where the messages of a depth stream come from: the hardened MCAP reader, or a ROS 1 bag /
+/// rosbag2 container yielding the same records.
+enum ItemSource {
+    Mcap(McapReader<BufReader<File>>),
+    Container(Box<dyn MessageContainer>),
+}
+
+/// A front-to-back message stream over a recording with ROS messages (MCAP, ROS 1 bag,
+/// rosbag2), through the same readers as the events, so damaged and hostile files end in the
+/// same clear errors.
 struct McapStream {
-    path: PathBuf,
-    file: File,
-    reader: LinearReader,
+    source: ItemSource,
     schemas: HashMap<u16, String>,
     channels: HashMap<u16, ChannelInfo>,
     /// The file ended inside a record (a recording cut off): every complete message before
-    /// the cut was yielded, as the event reader does (`event-formats.md` §1.4).
+    /// the cut was yielded, as the event reader does.
     truncated: bool,
 }
 
@@ -168,25 +177,25 @@ struct StreamMessage {
 
 impl McapStream {
     fn open(path: &Path) -> Result<Self, EvalError> {
-        let file = File::open(path).map_err(|source| EvalError::Io {
-            path: path.to_owned(),
-            source,
-        })?;
+        let format = detect_format(path)?;
+        let source = match format {
+            RecordingFormat::Mcap => ItemSource::Mcap(McapReader::open(path, Default::default())?),
+            RecordingFormat::Ros1Bag | RecordingFormat::Rosbag2 => {
+                ItemSource::Container(open_container(path, format, false)?)
+            }
+            // RAW, DAT, AEDAT4 and DSEC files carry events only.
+            _ => {
+                return Err(EvalError::NoDepthTopic {
+                    path: path.to_owned(),
+                })
+            }
+        };
         Ok(Self {
-            path: path.to_owned(),
-            file,
-            reader: LinearReader::new(),
+            source,
             schemas: HashMap::new(),
             channels: HashMap::new(),
             truncated: false,
         })
-    }
-
-    fn err(&self, reason: impl std::fmt::Display) -> EvalError {
-        EvalError::Mcap {
-            path: self.path.clone(),
-            reason: reason.to_string(),
-        }
     }
 
     /// The next message whose topic passes `want`; `None` at the end of the file.
@@ -195,42 +204,28 @@ impl McapStream {
         want: &dyn Fn(&ChannelInfo) -> bool,
     ) -> Result<Option<StreamMessage>, EvalError> {
         loop {
-            let event = match self.reader.next_event() {
-                None => return Ok(None),
-                Some(Err(mcap::McapError::UnexpectedEof)) => {
+            let item = match &mut self.source {
+                ItemSource::Mcap(m) => m.next_item()?,
+                ItemSource::Container(c) => c.next_item()?,
+            };
+            let Some(item) = item else {
+                let warnings = match &mut self.source {
+                    ItemSource::Mcap(m) => m.take_warnings(),
+                    ItemSource::Container(c) => c.take_warnings(),
+                };
+                if warnings
+                    .iter()
+                    .any(|w| matches!(w, Warning::Truncated { .. }))
+                {
                     self.truncated = true;
-                    return Ok(None);
                 }
-                Some(Err(e)) => return Err(self.err(e)),
-                Some(Ok(ev)) => ev,
+                return Ok(None);
             };
-            let (opcode, data) = match event {
-                LinearReadEvent::ReadRequest(need) => {
-                    let n = self.file.read(self.reader.insert(need)).map_err(|source| {
-                        EvalError::Io {
-                            path: self.path.clone(),
-                            source,
-                        }
-                    })?;
-                    self.reader.notify_read(n);
-                    continue;
+            match item {
+                McapItem::Schema(s) => {
+                    self.schemas.insert(s.id, s.name);
                 }
-                LinearReadEvent::Record { opcode, data } => (opcode, data),
-            };
-            let record = match mcap::parse_record(opcode, data) {
-                Ok(r) => r,
-                Err(e) => {
-                    return Err(EvalError::Mcap {
-                        path: self.path.clone(),
-                        reason: e.to_string(),
-                    })
-                }
-            };
-            match record {
-                Record::Schema { header, .. } => {
-                    self.schemas.insert(header.id, header.name);
-                }
-                Record::Channel(c) => {
+                McapItem::Channel(c) => {
                     let schema = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
                     self.channels.insert(
                         c.id,
@@ -241,17 +236,16 @@ impl McapStream {
                         },
                     );
                 }
-                Record::Message { header, data } => {
-                    if let Some(ch) = self.channels.get(&header.channel_id) {
+                McapItem::Message(m) => {
+                    if let Some(ch) = self.channels.get(&m.channel_id) {
                         if want(ch) {
                             return Ok(Some(StreamMessage {
                                 channel: ch.clone(),
-                                data: data.into_owned(),
+                                data: m.data,
                             }));
                         }
                     }
                 }
-                _ => {}
             }
         }
     }
@@ -301,6 +295,13 @@ pub const MVSEC_DEPTH_TOPIC: &str = "/davis/left/depth_image_raw";
 /// Finds the depth topic of `path` (`topic` if given, else the only image topic with a depth
 /// encoding, else [`MVSEC_DEPTH_TOPIC`]) and collects its stamps.
 pub fn scan_depth_topic(path: &Path, topic: Option<&str>) -> Result<DepthTopic, EvalError> {
+    if let Some(gt) = Hdf5Depth::open(path, topic)? {
+        return Ok(DepthTopic {
+            topic: gt.topic.clone(),
+            stamps_ns: gt.stamps_ns()?,
+            truncated: false,
+        });
+    }
     let mut stream = McapStream::open(path)?;
     let mut found: BTreeMap<String, Vec<u64>> = BTreeMap::new();
     let want = |c: &ChannelInfo| is_image_schema(&c.schema) && topic.is_none_or(|t| t == c.topic);
@@ -347,6 +348,14 @@ pub fn scan_depth_topic(path: &Path, topic: Option<&str>) -> Result<DepthTopic, 
 /// Every depth map of `topic`, in metres, with its header stamp (stream order). For training
 /// sets, which are read once and kept ([`crate::train`]); evaluation streams instead.
 pub fn read_depth_maps(path: &Path, topic: &str) -> Result<Vec<(u64, Array2<f32>)>, EvalError> {
+    if let Some(gt) = Hdf5Depth::open(path, Some(topic))? {
+        let stamps = gt.stamps_ns()?;
+        let mut maps = Vec::with_capacity(stamps.len());
+        for (j, stamp) in stamps.into_iter().enumerate() {
+            maps.push((stamp, gt.maps.read(j)?));
+        }
+        return Ok(maps);
+    }
     let mut stream = McapStream::open(path)?;
     let want = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == topic;
     let mut maps = Vec::new();
@@ -469,14 +478,92 @@ pub fn pair_by_stamp(pred: &[u64], target: &[u64], tolerance_ns: u64) -> Vec<(us
         .collect()
 }
 
-/// The depth maps (metres) of one image topic of an MCAP file, by position in stream order
-/// (the positions of [`DepthTopic::stamps_ns`]), streamed front to back: asking for an earlier
-/// position than the last restarts the stream, which costs time, not memory. The last map is
-/// kept, so asking for it again is free.
+/// The ground-truth depth of MVSEC's HDF5 layout: `davis/<camera>/depth_image_raw` with its
+/// `_ts` stamps, in the `*_gt.hdf5` file beside a `*_data.hdf5` (either may be given).
+struct Hdf5Depth {
+    maps: MvsecDepth,
+    /// The ROS topic MVSEC's bags carry the same maps on, so outputs and messages name them
+    /// alike whatever the container.
+    topic: String,
+}
+
+impl Hdf5Depth {
+    /// `Ok(None)` when `path` is not HDF5. `topic` picks the camera (`/davis/right/...` or
+    /// `davis/right`); the left one by default.
+    fn open(path: &Path, topic: Option<&str>) -> Result<Option<Self>, EvalError> {
+        if path.is_dir() || detect_format(path)? != RecordingFormat::Hdf5 {
+            return Ok(None);
+        }
+        let camera = topic.map(|t| {
+            t.trim_start_matches('/')
+                .trim_end_matches('/')
+                .trim_end_matches("/depth_image_raw")
+                .to_owned()
+        });
+        let gt = mvsec_ground_truth_file(path);
+        // DSEC files, and MVSEC data files without their `_gt` beside them, hold no depth.
+        if !matches!(
+            hdf5::probe(&gt, camera.as_deref()),
+            Ok(hdf5::Hdf5Layout::MvsecDepth { .. })
+        ) {
+            return Err(EvalError::NoDepthTopic {
+                path: path.to_owned(),
+            });
+        }
+        let maps = MvsecDepth::open(&gt, camera.as_deref())?;
+        let topic = format!("/{}/depth_image_raw", maps.camera());
+        Ok(Some(Self { maps, topic }))
+    }
+
+    fn stamps_ns(&self) -> Result<Vec<u64>, EvalError> {
+        self.maps
+            .stamps_ns()
+            .into_iter()
+            .enumerate()
+            .map(|(j, s)| {
+                u64::try_from(s).map_err(|_| EvalError::Topic {
+                    path: self.maps.path().to_owned(),
+                    reason: format!("{}: depth stamp {j} is negative ({s} ns)", self.topic),
+                })
+            })
+            .collect()
+    }
+}
+
+/// MVSEC ships events in `NAME_data.hdf5` and depth in `NAME_gt.hdf5`: given the data file,
+/// the ground-truth file beside it when there is one; else `path` itself.
+pub fn mvsec_ground_truth_file(path: &Path) -> PathBuf {
+    let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+        return path.to_owned();
+    };
+    match name.rfind("_data.") {
+        Some(at) => {
+            let gt = path.with_file_name(format!("{}_gt.{}", &name[..at], &name[at + 6..]));
+            if gt.is_file() {
+                gt
+            } else {
+                path.to_owned()
+            }
+        }
+        None => path.to_owned(),
+    }
+}
+
+/// Where a [`DepthTopicReader`] reads its maps.
+enum MapSource {
+    Messages(McapStream),
+    Hdf5(Hdf5Depth),
+}
+
+/// The depth maps (metres) of one image topic of a recording, by position in stream order
+/// (the positions of [`DepthTopic::stamps_ns`]). Message containers are streamed front to back:
+/// asking for an earlier position than the last restarts the stream, which costs time, not
+/// memory; HDF5 ground truth reads the one map asked for. The last map is kept, so asking for
+/// it again is free.
 pub struct DepthTopicReader {
     path: PathBuf,
     topic: String,
-    stream: McapStream,
+    source: MapSource,
     /// Messages of the topic read so far.
     at: usize,
     cached: Option<(usize, Array2<f32>)>,
@@ -484,10 +571,14 @@ pub struct DepthTopicReader {
 
 impl DepthTopicReader {
     pub fn open(path: &Path, topic: &str) -> Result<Self, EvalError> {
+        let source = match Hdf5Depth::open(path, Some(topic))? {
+            Some(gt) => MapSource::Hdf5(gt),
+            None => MapSource::Messages(McapStream::open(path)?),
+        };
         Ok(Self {
             path: path.to_owned(),
             topic: topic.to_owned(),
-            stream: McapStream::open(path)?,
+            source,
             at: 0,
             cached: None,
         })
@@ -504,20 +595,25 @@ impl DepthTopicReader {
     /// The map at position `j` of the topic.
     pub fn get(&mut self, j: usize) -> Result<&Array2<f32>, EvalError> {
         if self.cached.as_ref().is_none_or(|(k, _)| *k != j) {
-            if j < self.at {
-                self.stream = McapStream::open(&self.path)?;
-                self.at = 0;
-            }
-            let topic = self.topic.clone();
-            let want = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == topic;
-            let depth = loop {
-                let msg = self.stream.next(&want)?.ok_or_else(|| EvalError::Mcap {
-                    path: self.path.clone(),
-                    reason: "file changed while reading".into(),
-                })?;
-                self.at += 1;
-                if self.at - 1 == j {
-                    break depth_of(&self.path, &msg)?;
+            let depth = match &mut self.source {
+                MapSource::Hdf5(gt) => gt.maps.read(j)?,
+                MapSource::Messages(stream) => {
+                    if j < self.at {
+                        *stream = McapStream::open(&self.path)?;
+                        self.at = 0;
+                    }
+                    let topic = self.topic.clone();
+                    let want = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == topic;
+                    loop {
+                        let msg = stream.next(&want)?.ok_or_else(|| EvalError::Mcap {
+                            path: self.path.clone(),
+                            reason: "file changed while reading".into(),
+                        })?;
+                        self.at += 1;
+                        if self.at - 1 == j {
+                            break depth_of(&self.path, &msg)?;
+                        }
+                    }
                 }
             };
             self.cached = Some((j, depth));

@@ -142,6 +142,9 @@ pub enum EvalError {
     },
     #[error("{path}: {reason}")]
     Mcap { path: PathBuf, reason: String },
+    /// The recording's container or format could not be read (the error says where).
+    #[error(transparent)]
+    Events(#[from] crate::events::EventsError),
     #[error("{path}: topic {topic}: {source}")]
     Image {
         path: PathBuf,
@@ -150,7 +153,7 @@ pub enum EvalError {
     },
     #[error("{path}: {reason}")]
     Topic { path: PathBuf, reason: String },
-    #[error("{path}: no sensor_msgs/Image topic with a 32FC1/16UC1 depth encoding")]
+    #[error("{path}: no depth: no sensor_msgs/Image topic with a 32FC1/16UC1 depth encoding, and no MVSEC depth_image_raw dataset")]
     NoDepthTopic { path: PathBuf },
     #[error("no prediction lies within {tolerance_ms} ms of a target stamp ({pred_count} predictions, {target_count} targets)")]
     NoPairs {

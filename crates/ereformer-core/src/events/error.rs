@@ -160,7 +160,9 @@ pub enum EventsError {
     },
 
     /// The file's content matches none of the formats the engine reads.
-    #[error("{file}: not a recording this engine reads ({reason}); formats read: {SUPPORTED_FORMATS}")]
+    #[error(
+        "{file}: not a recording this engine reads ({reason}); formats read: {SUPPORTED_FORMATS}"
+    )]
     UnknownFormat { file: PathBuf, reason: String },
 
     /// Damage or an unsupported variant inside a non-MCAP format (a RAW header, an AEDAT4

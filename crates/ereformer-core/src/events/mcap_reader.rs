@@ -23,7 +23,7 @@ use mcap::records::{op, Record};
 
 use super::error::EventsError;
 
-const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+pub(crate) const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 const PREFIX_LEN: u64 = 9;
 /// Footer record: opcode + length + 8 + 8 + 4.
 const FOOTER_RECORD_LEN: u64 = 9 + 20;

@@ -6,6 +6,7 @@ use std::io::{Read, Seek};
 use std::path::{Path, PathBuf};
 
 use super::codecs::PayloadEncoding;
+use super::containers::MessageContainer;
 use super::error::EventsError;
 use super::event::EventBatch;
 use super::mcap_reader::{
@@ -21,6 +22,10 @@ pub struct ReaderOptions {
     pub topic: Option<String>,
     /// Skip (and count) damaged chunks instead of failing.
     pub lenient: bool,
+    /// Sensor `(width, height)` for formats whose files do not state it (old Prophesee RAW
+    /// headers, DSEC and MVSEC HDF5); a stated size always wins. Without either the size is
+    /// derived from the largest coordinates in the file, with a warning.
+    pub sensor_size: Option<(u32, u32)>,
 }
 
 /// Counters of what the reader has seen so far.
@@ -148,6 +153,57 @@ fn scan_topics<R: Read>(
     }
 }
 
+/// Where an [`EventReader`]'s records come from: one MCAP file, or another message container
+/// (a ROS 1 bag, a rosbag2 folder) yielding the same records.
+enum MessageSource<R> {
+    Mcap(McapReader<R>),
+    Container(Box<dyn MessageContainer>),
+}
+
+impl<R: Read> MessageSource<R> {
+    fn next_item(&mut self) -> Result<Option<McapItem>, EventsError> {
+        match self {
+            MessageSource::Mcap(m) => m.next_item(),
+            MessageSource::Container(c) => c.next_item(),
+        }
+    }
+
+    fn file(&self) -> &Path {
+        match self {
+            MessageSource::Mcap(m) => m.file(),
+            MessageSource::Container(c) => c.file(),
+        }
+    }
+
+    fn take_warnings(&mut self) -> Vec<Warning> {
+        match self {
+            MessageSource::Mcap(m) => m.take_warnings(),
+            MessageSource::Container(c) => c.take_warnings(),
+        }
+    }
+
+    fn skipped_chunks(&self) -> u64 {
+        match self {
+            MessageSource::Mcap(m) => m.skipped_chunks(),
+            MessageSource::Container(c) => c.skipped_chunks(),
+        }
+    }
+
+    fn buffered_bytes(&self) -> usize {
+        match self {
+            MessageSource::Mcap(m) => m.buffered_bytes(),
+            MessageSource::Container(c) => c.buffered_bytes(),
+        }
+    }
+
+    fn peak_buffered_bytes(&self) -> usize {
+        match self {
+            MessageSource::Mcap(m) => m.peak_buffered_bytes(),
+            MessageSource::Container(c) => c.peak_buffered_bytes(),
+        }
+    }
+}
+
 /// The decoded events of one topic, one [`EventBatch`] per message, in stream order.
 ///
 /// Memory stays bounded by the largest chunk whatever the file length. Errors carry the file,
@@ -168,7 +224,7 @@ fn scan_topics<R: Read>(
 /// # Ok::<(), ereformer_core::events::EventsError>(())
 /// ```
 pub struct EventReader<R> {
-    mcap: McapReader<R>,
+    source: MessageSource<R>,
     registry: Registry,
     decoder: TopicDecoder,
     /// `None` until the topic is known (a stream without `topic` picks the first event topic).
@@ -240,7 +296,12 @@ impl<R: Read + Seek> EventReader<R> {
         };
         let decoder = TopicDecoder::new(name, meta.clone())?;
         let mcap = McapReader::with_end(src, name, end, mcap_opts);
-        Ok(Self::with_parts(mcap, registry, decoder, Some(meta.topic)))
+        Ok(Self::with_parts(
+            MessageSource::Mcap(mcap),
+            registry,
+            decoder,
+            Some(meta.topic),
+        ))
     }
 }
 
@@ -281,21 +342,44 @@ impl<R: Read> EventReader<R> {
             }
             let mut decoder = TopicDecoder::new(name, meta.clone())?;
             let first = decoder.decode(&msg)?;
-            let mut reader = Self::with_parts(mcap, registry, decoder, Some(meta.topic));
+            let mut reader = Self::with_parts(
+                MessageSource::Mcap(mcap),
+                registry,
+                decoder,
+                Some(meta.topic),
+            );
             reader.account(&first);
             reader.peeked = Some(first);
             return Ok(reader);
         }
     }
 
+    /// Reads the chosen event topic of a ROS 1 bag or rosbag2 folder: the topic is selected
+    /// from the container's index as for an MCAP summary.
+    pub fn from_container(
+        mut container: Box<dyn MessageContainer>,
+        opts: ReaderOptions,
+    ) -> Result<Self, EventsError> {
+        let candidates = container.topics()?;
+        let name = container.file().to_path_buf();
+        let meta = select_topic(&name, &candidates, opts.topic.as_deref())?;
+        let decoder = TopicDecoder::new(&name, meta.clone())?;
+        Ok(Self::with_parts(
+            MessageSource::Container(container),
+            Registry::default(),
+            decoder,
+            Some(meta.topic),
+        ))
+    }
+
     fn with_parts(
-        mcap: McapReader<R>,
+        source: MessageSource<R>,
         registry: Registry,
         decoder: TopicDecoder,
         chosen: Option<String>,
     ) -> Self {
         Self {
-            mcap,
+            source,
             registry,
             decoder,
             chosen,
@@ -344,26 +428,26 @@ impl<R: Read> EventReader<R> {
 
     pub fn stats(&self) -> ReaderStats {
         ReaderStats {
-            skipped_chunks: self.mcap.skipped_chunks(),
+            skipped_chunks: self.source.skipped_chunks(),
             ..self.stats
         }
     }
 
     /// Truncation, skipped chunks and other recoveries, so far.
     pub fn warnings(&mut self) -> &[Warning] {
-        let new = self.mcap.take_warnings();
+        let new = self.source.take_warnings();
         self.warnings.extend(new);
         &self.warnings
     }
 
     /// Bytes held by the container reader (bounded by the largest chunk).
     pub fn buffered_bytes(&self) -> usize {
-        self.mcap.buffered_bytes()
+        self.source.buffered_bytes()
     }
 
     /// The largest [`Self::buffered_bytes`] so far.
     pub fn peak_buffered_bytes(&self) -> usize {
-        self.mcap.peak_buffered_bytes()
+        self.source.peak_buffered_bytes()
     }
 
     fn prime(&mut self) -> Result<(), EventsError> {
@@ -424,7 +508,7 @@ impl<R: Read> EventReader<R> {
             return None;
         }
         loop {
-            let item = match self.mcap.next_item() {
+            let item = match self.source.next_item() {
                 Ok(Some(item)) => item,
                 Ok(None) => {
                     self.done = true;
@@ -458,7 +542,7 @@ impl<R: Read> EventReader<R> {
 
     /// The file name used in messages.
     pub fn file(&self) -> PathBuf {
-        self.mcap.file().to_path_buf()
+        self.source.file().to_path_buf()
     }
 }
 

@@ -23,7 +23,7 @@ use crate::depth::{DepthFrame, DepthNormalization};
 use crate::engine::{Engine, EngineError};
 use crate::eval::inputs::{scan_depth_topic, DepthTopicReader, StampIndex};
 use crate::eval::EvalError;
-use crate::events::{EventBatch, EventReader, EventsError, PayloadEncoding, ReaderOptions};
+use crate::events::{EventBatch, EventsError, ReaderOptions, Recording};
 use crate::output::{self, AnyDepthWriter, DepthWriter, OutputConfig, OutputError, Summary};
 use crate::tensors::{Crop, Representation, TensorBuilder, TensorOptions, TensorsError};
 
@@ -84,6 +84,9 @@ pub struct InferConfig {
     pub topic: Option<String>,
     /// Skip damaged chunks instead of failing.
     pub lenient: bool,
+    /// Sensor `(width, height)` for files that do not state one (see
+    /// [`ReaderOptions::sensor_size`]).
+    pub sensor_size: Option<(u32, u32)>,
     pub binning: BinningMode,
     /// Start and end, relative to the first event of the topic.
     pub start: Option<Offset>,
@@ -131,6 +134,7 @@ impl InferConfig {
         Self {
             topic: None,
             lenient: false,
+            sensor_size: None,
             binning: BinningMode::default(),
             start: None,
             end: None,
@@ -263,12 +267,10 @@ impl RosClock {
     }
 }
 
-type FileEventReader = EventReader<std::io::BufReader<std::fs::File>>;
-
 /// A recording's event batches within the window `[start, end)` (µs from the first event):
 /// events outside are dropped before binning, and reading stops at the end.
 struct WindowedEvents {
-    reader: FileEventReader,
+    reader: Recording,
     clock: RosClock,
     start: Option<i64>,
     end: Option<i64>,
@@ -328,12 +330,13 @@ fn recording_span_us(input: &Path) -> Option<i64> {
     Some((span_ns / 1000) as i64)
 }
 
-fn open_reader(input: &Path, config: &InferConfig) -> Result<FileEventReader, PipelineError> {
-    Ok(EventReader::open(
+fn open_reader(input: &Path, config: &InferConfig) -> Result<Recording, PipelineError> {
+    Ok(Recording::open(
         input,
         ReaderOptions {
             topic: config.topic.clone(),
             lenient: config.lenient,
+            sensor_size: config.sensor_size,
         },
     )?)
 }
@@ -509,7 +512,7 @@ struct Stream {
 impl Stream {
     fn open(spec: &StreamSpec, config: &InferConfig) -> Result<Self, PipelineError> {
         let mut reader = open_reader(&spec.input, config)?;
-        let topic = reader.topic().topic.clone();
+        let topic = reader.topic_name().unwrap_or_default().to_owned();
         let sensor = reader
             .sensor_size()?
             .ok_or_else(|| PipelineError::NoSensorSize {
@@ -518,7 +521,7 @@ impl Stream {
             })?;
         let frame_id = reader.frame_id()?.unwrap_or_default();
         let clock = RosClock {
-            sensor_time: reader.encoding() == Some(PayloadEncoding::Evt3),
+            sensor_time: reader.sensor_time(),
             offset_us: None,
         };
         let builder = TensorBuilder::new(config.representation, sensor, config.tensor.clone())?;
@@ -559,12 +562,18 @@ impl Stream {
             let hi = end.map_or(full, |e| e.min(full));
             (hi - start.unwrap_or(0)).max(0)
         });
+        // A time index (DSEC's) lets `--start` skip what it would drop; times stay relative to
+        // the first event of the whole recording either way.
+        let first_t = match start {
+            Some(s) if s > 0 => reader.seek_from_first(s)?,
+            _ => None,
+        };
         let events = WindowedEvents {
             reader,
             clock,
             start,
             end,
-            first_t: None,
+            first_t,
             dropped: 0,
             finished: false,
         };

@@ -17,7 +17,7 @@ use super::TrainError;
 use crate::binning::{Binner, BinningConfig, BinningMode};
 use crate::depth::DepthNormalization;
 use crate::eval::inputs::{read_depth_maps, scan_depth_topic, MeanDepthAccumulator};
-use crate::events::{EventReader, ReaderOptions};
+use crate::events::{ReaderOptions, Recording as EventRecording};
 use crate::tensors::{Representation, TensorBuilder, TensorOptions};
 
 /// How recordings are read and sequences are drawn.
@@ -97,17 +97,23 @@ impl Recording {
                 stamps_us[k - 1]
             )));
         }
-        let mut reader = EventReader::open(
+        // Files that state no sensor size (MVSEC's HDF5) take the depth maps' size: ground
+        // truth is at the sensor's resolution.
+        let map_size = maps
+            .first()
+            .map(|(_, m)| (m.dim().1 as u32, m.dim().0 as u32));
+        let mut reader = EventRecording::open(
             path,
             ReaderOptions {
                 topic: config.event_topic.clone(),
-                lenient: false,
+                sensor_size: map_size,
+                ..Default::default()
             },
         )?;
         let sensor = reader.sensor_size()?.ok_or_else(|| {
             data_err(format!(
                 "event topic {} gives no sensor size",
-                reader.topic().topic
+                reader.topic_name().unwrap_or("of the file")
             ))
         })?;
         let size = (sensor.1 as usize, sensor.0 as usize);

@@ -43,8 +43,13 @@ def infer(
     side_by_side: bool = False,
     lenient: bool = False,
     force: bool = False,
+    sensor_size: Optional[Tuple[int, int]] = None,
 ) -> Dict[str, Any]:
     """Runs the same job as ``ereformer infer`` and returns its summary (``--json``).
+
+    ``input`` is a recording in any format ``ereformer infer`` reads (MCAP, rosbag2 folder or
+    ``.db3``, ROS 1 bag, Prophesee RAW/DAT, AEDAT4, DSEC/MVSEC HDF5); ``sensor_size``
+    ``(width, height)`` serves files that state none.
 
     ``weights`` is a checkpoint path (loaded on ``device`` with ``config``) or a loaded
     :class:`Model`. ``format`` is ``mcap`` (default for a ``.mcap`` output), ``npy``, ``png16``
@@ -89,6 +94,7 @@ def infer(
         lenient=lenient,
         force=force,
         progress=progress,
+        sensor_size=None if sensor_size is None else (int(sensor_size[0]), int(sensor_size[1])),
     )
     summary: Dict[str, Any] = json.loads(text)
     return summary

@@ -159,13 +159,16 @@ class Stream:
         x: Any = None,
         y: Any = None,
         p: Any = None,
+        time_unit: str = "us",
     ) -> List[DepthFrame]:
         """Adds events (in time order) and returns the depth frames they complete.
 
-        ``events`` is a structured array (fields ``t, x, y`` and ``p``/``on``/``polarity``, t in
-        µs), a mapping, or a ``(t, x, y, p)`` tuple; or pass ``t=, x=, y=, p=``.
+        ``events`` is a structured array (fields ``t, x, y`` and ``p``/``on``/``polarity``), a
+        mapping, a ``(t, x, y, p)`` tuple or an ``N x 4`` array of ``x, y, t, p`` rows (MVSEC);
+        or pass ``t=, x=, y=, p=``. Times are integer µs, or numbers in ``time_unit``
+        (``"s"`` for MVSEC's float seconds, ``"ms"``, ``"ns"``), rounded to the nearest µs.
         """
-        arrays = as_event_arrays(events, t=t, x=x, y=y, p=p)
+        arrays = as_event_arrays(events, t=t, x=x, y=y, p=p, time_unit=time_unit)
         return self._frames(self._native.push(*arrays))
 
     def flush(self) -> List[DepthFrame]:

@@ -33,10 +33,12 @@ def build(
     histogram_clip: Optional[int] = None,
     histogram_normalize: bool = False,
     tau_us: float = 50_000.0,
+    time_unit: str = "us",
 ) -> npt.NDArray[np.float32]:
     """Any representation by name: ``frame``, ``histogram``, ``voxel`` / ``voxel:B`` or
-    ``time_surface`` (the names of ``ereformer infer --representation``)."""
-    t, x, y, p = as_event_arrays(events)
+    ``time_surface`` (the names of ``ereformer infer --representation``). Event times are
+    integer µs, or numbers in ``time_unit`` (``"s"`` for MVSEC's float seconds)."""
+    t, x, y, p = as_event_arrays(events, time_unit=time_unit)
     w, h = (int(v) for v in sensor_size)
     return _ereformer.build_tensor(
         representation,
