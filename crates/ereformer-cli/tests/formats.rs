@@ -155,7 +155,11 @@ fn eval_and_train_on_mvsec_hdf5() {
     // Metric depth passes through the evaluator's float32 log-depth normalisation, which leaves
     // about 1e-5 of Abs.Rel even for identical maps.
     assert!(itself["abs_rel_diff"].as_f64().unwrap() < 1e-4, "{itself}");
-    assert_eq!(itself["threshold_delta_1.25"].as_f64(), Some(1.0), "{itself}");
+    assert_eq!(
+        itself["threshold_delta_1.25"].as_f64(),
+        Some(1.0),
+        "{itself}"
+    );
     assert_eq!(itself["frames"], 21, "{itself}");
 
     // A prediction written by `infer` pairs with the ground truth by stamp.

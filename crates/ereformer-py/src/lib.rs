@@ -524,7 +524,10 @@ impl NativeState {
 /// `chunk_events` events, each returned as `(t, x, y, p)` arrays.
 #[pyclass(module = "ereformer._ereformer")]
 struct NativeEventReader {
-    reader: Option<Box<Recording>>,
+    /// Python objects must be shareable between threads; some readers are only `Send` (a
+    /// rosbag2 sqlite connection), so the reader sits behind a mutex. Methods that take
+    /// `&mut self` reach it without locking.
+    reader: Option<Box<Mutex<Recording>>>,
     chunk_events: usize,
     pending: Vec<Event>,
     done: bool,
@@ -553,7 +556,7 @@ impl NativeEventReader {
             )?)
         })?;
         Ok(Self {
-            reader: Some(Box::new(reader)),
+            reader: Some(Box::new(Mutex::new(reader))),
             chunk_events: chunk_events.max(1),
             pending: Vec::new(),
             done: false,
@@ -564,20 +567,20 @@ impl NativeEventReader {
     #[getter]
     fn topic(&self) -> Option<String> {
         self.reader
-            .as_ref()
-            .and_then(|r| r.topic_name().map(str::to_owned))
+            .as_deref()
+            .and_then(|r| lock(r).topic_name().map(str::to_owned))
     }
 
     /// The detected format's name (`mcap`, `rosbag2`, `ros1_bag`, `prophesee_raw`, ...).
     #[getter]
     fn format(&self) -> Option<&'static str> {
-        self.reader.as_ref().map(|r| r.format().name())
+        self.reader.as_deref().map(|r| lock(r).format().name())
     }
 
     /// `(width, height)` declared by the messages or the file, else the one given, else
     /// derived from the events.
     fn sensor_size(&mut self, py: Python<'_>) -> PyResult<Option<(u32, u32)>> {
-        let Some(r) = self.reader.as_mut() else {
+        let Some(r) = self.reader.as_deref_mut().map(unlocked) else {
             return Ok(None);
         };
         compute(py, move || Ok(r.sensor_size()?))
@@ -585,17 +588,17 @@ impl NativeEventReader {
 
     fn warnings(&mut self) -> Vec<String> {
         self.reader
-            .as_mut()
-            .map(|r| r.warnings().iter().map(|w| w.to_string()).collect())
+            .as_deref_mut()
+            .map(|r| unlocked(r).warnings().iter().map(|w| w.to_string()).collect())
             .unwrap_or_default()
     }
 
     /// Messages read and events dropped outside the declared sensor.
     fn stats(&self) -> (u64, u64) {
         self.reader
-            .as_ref()
+            .as_deref()
             .map(|r| {
-                let s = r.stats();
+                let s = lock(r).stats();
                 (s.messages, s.dropped)
             })
             .unwrap_or((0, 0))
@@ -617,7 +620,7 @@ impl NativeEventReader {
         if self.done {
             return Ok(None);
         }
-        let Some(reader) = self.reader.as_mut() else {
+        let Some(reader) = self.reader.as_deref_mut().map(unlocked) else {
             return Ok(None);
         };
         let chunk = self.chunk_events;
@@ -661,6 +664,11 @@ impl NativeEventReader {
         self.pending.clear();
         self.done = true;
     }
+}
+
+/// The reader behind an exclusive reference, without locking.
+fn unlocked(m: &mut Mutex<Recording>) -> &mut Recording {
+    m.get_mut().unwrap_or_else(|p| p.into_inner())
 }
 
 /// `ereformer info --json` as a string, and the kind of the error that stopped the reading

@@ -49,7 +49,12 @@ def _coordinate(a: Any, name: str) -> npt.NDArray[np.uint16]:
     arr = np.asarray(a)
     if arr.dtype == np.uint16:
         return np.ascontiguousarray(arr)
-    if arr.dtype.kind not in "iu":
+    if arr.dtype.kind == "f":
+        # Whole numbers stored as floats (MVSEC's float64 rows) are coordinates too; anything
+        # else is a unit or column mistake.
+        if not np.all(np.isfinite(arr) & (arr == np.floor(arr))):
+            raise TypeError(f"event {name} must be whole numbers, got non-integral {arr.dtype}")
+    elif arr.dtype.kind not in "iu":
         raise TypeError(f"event {name} must be integers, got dtype {arr.dtype}")
     # Out-of-range coordinates become 65535, outside any sensor: the binner drops and counts them.
     bad = (arr < 0) | (arr > 65535)
