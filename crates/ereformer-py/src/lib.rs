@@ -589,7 +589,13 @@ impl NativeEventReader {
     fn warnings(&mut self) -> Vec<String> {
         self.reader
             .as_deref_mut()
-            .map(|r| unlocked(r).warnings().iter().map(|w| w.to_string()).collect())
+            .map(|r| {
+                unlocked(r)
+                    .warnings()
+                    .iter()
+                    .map(|w| w.to_string())
+                    .collect()
+            })
             .unwrap_or_default()
     }
 

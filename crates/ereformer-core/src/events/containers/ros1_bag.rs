@@ -1261,7 +1261,8 @@ pub(crate) mod tests {
     pub(crate) fn fixture(name: &str) -> Option<PathBuf> {
         let candidates = [
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/formats"),
-            PathBuf::from("/work/shared/fixtures/formats"),
+            PathBuf::from(std::env::var_os("EREFORMER_SHARED").unwrap_or_default())
+                .join("fixtures/formats"),
         ];
         candidates.iter().map(|d| d.join(name)).find(|p| p.exists())
     }

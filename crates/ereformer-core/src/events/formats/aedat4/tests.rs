@@ -12,7 +12,9 @@ fn fixture(name: &str) -> Option<PathBuf> {
         PathBuf::from(env!("CARGO_MANIFEST_DIR"))
             .join("../../../shared/fixtures/formats")
             .join(name),
-        PathBuf::from("/work/shared/fixtures/formats").join(name),
+        PathBuf::from(std::env::var_os("EREFORMER_SHARED").unwrap_or_default())
+            .join("fixtures/formats")
+            .join(name),
     ];
     candidates.into_iter().find(|p| p.exists())
 }

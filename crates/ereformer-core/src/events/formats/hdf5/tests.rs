@@ -13,7 +13,9 @@ fn fixture(name: &str) -> Option<PathBuf> {
             "/../../../shared/fixtures/formats"
         ))
         .join(name),
-        PathBuf::from("/work/shared/fixtures/formats").join(name),
+        PathBuf::from(std::env::var_os("EREFORMER_SHARED").unwrap_or_default())
+            .join("fixtures/formats")
+            .join(name),
     ];
     candidates.into_iter().find(|p| p.exists())
 }

@@ -83,7 +83,8 @@ mod tests {
     fn fixture(name: &str) -> Option<PathBuf> {
         [
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/formats"),
-            PathBuf::from("/work/shared/fixtures/formats"),
+            PathBuf::from(std::env::var_os("EREFORMER_SHARED").unwrap_or_default())
+                .join("fixtures/formats"),
         ]
         .into_iter()
         .map(|d| d.join(name))
