@@ -451,6 +451,11 @@ impl DirectReader {
                 message: format!("start {offset_us} µs after the first event at {t0} µs overflows"),
             })?;
         if self.stream.seek_to_time(target)? {
+            // The first batch is left behind: its events were never passed on.
+            self.stats.messages -= 1;
+            self.stats.events -= first.events.len() as u64;
+            self.stats.triggers -= first.triggers.len() as u64;
+            self.stats.dropped -= first.dropped;
             Ok(Some(t0))
         } else {
             self.peeked = Some(first);
