@@ -108,7 +108,11 @@ impl PartialFile {
             self.temp.persist_noclobber(&target)
         };
         match result {
-            Ok(()) => Ok(target),
+            Ok(()) => {
+                let (parent, _) = parent_and_prefix(&target)?;
+                sync_dir(&parent)?;
+                Ok(target)
+            }
             Err(e) if e.error.kind() == std::io::ErrorKind::AlreadyExists => {
                 Err(OutputError::Exists { path: target })
             }
@@ -167,6 +171,9 @@ impl PartialDir {
             None
         };
         let staged = self.dir.path().to_owned();
+        // The files and the folder reach the disk before the rename makes them the output, so
+        // a crash after it cannot leave a named output with missing or empty files.
+        sync_folder(&staged)?;
         if let Err(source) = std::fs::rename(&staged, &target) {
             if let Some((_, old)) = &trash {
                 let _ = std::fs::rename(old, &target);
@@ -179,8 +186,33 @@ impl PartialDir {
         // The staged folder now lives at `target`; the TempDir must not delete it.
         let _ = self.dir.keep();
         drop(trash);
+        sync_dir(&parent)?;
         Ok(target)
     }
+}
+
+/// Syncs every file of a (flat) folder, then the folder itself.
+fn sync_folder(dir: &Path) -> Result<(), OutputError> {
+    for entry in std::fs::read_dir(dir).map_err(io_err(dir))? {
+        let path = entry.map_err(io_err(dir))?.path();
+        if path.is_file() {
+            File::open(&path)
+                .and_then(|f| f.sync_all())
+                .map_err(io_err(&path))?;
+        }
+    }
+    sync_dir(dir)
+}
+
+/// Syncs a folder's entries (the names in it), where the platform can.
+fn sync_dir(dir: &Path) -> Result<(), OutputError> {
+    #[cfg(unix)]
+    File::open(dir)
+        .and_then(|f| f.sync_all())
+        .map_err(io_err(dir))?;
+    #[cfg(not(unix))]
+    let _ = dir;
+    Ok(())
 }
 
 /// Writes `bytes` to `target` atomically (refusing an existing target unless `force`).

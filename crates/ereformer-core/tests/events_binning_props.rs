@@ -76,6 +76,7 @@ proptest! {
         let s = binner.stats();
         prop_assert_eq!(s.accepted, binned);
         prop_assert_eq!(s.accepted + s.dropped_out_of_bounds + s.dropped_backwards
-            + s.dropped_before_start + s.dropped_after_end + s.unbinned_after_last_stamp, n);
+            + s.dropped_before_start + s.dropped_after_end + s.unbinned_after_last_stamp
+            + s.dropped_over_capacity, n);
     }
 }

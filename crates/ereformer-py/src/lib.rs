@@ -59,6 +59,11 @@ enum CoreError {
         offset: Option<u64>,
     },
     Panic(String),
+    /// A job that failed midway: its summary, as JSON, rides on the exception.
+    Incomplete {
+        message: String,
+        summary_json: String,
+    },
 }
 
 impl CoreError {
@@ -94,6 +99,17 @@ impl CoreError {
                 }
                 err
             }
+            CoreError::Incomplete {
+                message,
+                summary_json,
+            } => match error_class(py, "IncompleteError") {
+                Ok(cls) => {
+                    let err = PyErr::from_type(cls, message);
+                    let _ = err.value(py).setattr("summary_json", summary_json);
+                    err
+                }
+                Err(e) => e,
+            },
             CoreError::Panic(message) => match error_class(py, "InternalError") {
                 Ok(c) => PyErr::from_type(c, format!("internal error in ereformer: {message}")),
                 Err(e) => e,
@@ -196,6 +212,10 @@ impl From<PipelineError> for CoreError {
                 CoreError::class("TensorsError", e)
             }
             e @ PipelineError::Batch(_) => CoreError::class("EngineError", e),
+            PipelineError::Incomplete(summary) => CoreError::Incomplete {
+                message: PipelineError::Incomplete(summary.clone()).to_string(),
+                summary_json: serde_json::to_string(&summary).unwrap_or_default(),
+            },
         }
     }
 }
@@ -227,8 +247,20 @@ fn value_error(class: &'static str, message: impl Into<String>) -> CoreError {
     }
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
+/// A panic inside a call (reported then as `InternalError`) leaves the object's state unknown:
+/// the mutex it poisoned makes every later call refuse, rather than go on from that state.
+fn poisoned(what: &str) -> CoreError {
+    value_error(
+        "InternalError",
+        format!(
+            "an earlier call on this {what} failed inside ereformer (an InternalError); its \
+             state is unknown, so it takes no more calls: make a new one"
+        ),
+    )
+}
+
+fn lock<'a, T>(m: &'a Mutex<T>, what: &str) -> CoreResult<MutexGuard<'a, T>> {
+    m.lock().map_err(|_| poisoned(what))
 }
 
 fn parse_json(
@@ -347,7 +379,23 @@ impl NativeEngine {
                 "this model is running an infer() job; use another Model meanwhile",
             ));
         }
-        Ok(lock(&self.engine))
+        lock(&self.engine, "Model")
+    }
+}
+
+/// Marks a Model busy with an `infer` job for as long as it lives, even if the job panics.
+struct InJob<'a>(&'a AtomicBool);
+
+impl<'a> InJob<'a> {
+    fn start(flag: &'a AtomicBool) -> Self {
+        flag.store(true, Ordering::Release);
+        Self(flag)
+    }
+}
+
+impl Drop for InJob<'_> {
+    fn drop(&mut self) {
+        self.0.store(false, Ordering::Release);
     }
 }
 
@@ -568,46 +616,41 @@ impl NativeEventReader {
     fn topic(&self) -> Option<String> {
         self.reader
             .as_deref()
-            .and_then(|r| lock(r).topic_name().map(str::to_owned))
+            .and_then(|r| lock(r, "EventReader").ok()?.topic_name().map(str::to_owned))
     }
 
     /// The detected format's name (`mcap`, `rosbag2`, `ros1_bag`, `prophesee_raw`, ...).
     #[getter]
     fn format(&self) -> Option<&'static str> {
-        self.reader.as_deref().map(|r| lock(r).format().name())
+        self.reader
+            .as_deref()
+            .and_then(|r| Some(lock(r, "EventReader").ok()?.format().name()))
     }
 
     /// `(width, height)` declared by the messages or the file, else the one given, else
     /// derived from the events.
     fn sensor_size(&mut self, py: Python<'_>) -> PyResult<Option<(u32, u32)>> {
-        let Some(r) = self.reader.as_deref_mut().map(unlocked) else {
+        let Some(r) = self.reader.as_deref() else {
             return Ok(None);
         };
-        compute(py, move || Ok(r.sensor_size()?))
+        compute(py, move || Ok(lock(r, "EventReader")?.sensor_size()?))
     }
 
-    fn warnings(&mut self) -> Vec<String> {
-        self.reader
-            .as_deref_mut()
-            .map(|r| {
-                unlocked(r)
-                    .warnings()
-                    .iter()
-                    .map(|w| w.to_string())
-                    .collect()
-            })
-            .unwrap_or_default()
+    fn warnings(&mut self, py: Python<'_>) -> PyResult<Vec<String>> {
+        let Some(r) = self.reader.as_deref() else {
+            return Ok(Vec::new());
+        };
+        let mut r = lock(r, "EventReader").map_err(|e| e.into_py(py))?;
+        Ok(r.warnings().iter().map(|w| w.to_string()).collect())
     }
 
     /// Messages read and events dropped outside the declared sensor.
-    fn stats(&self) -> (u64, u64) {
-        self.reader
-            .as_deref()
-            .map(|r| {
-                let s = lock(r).stats();
-                (s.messages, s.dropped)
-            })
-            .unwrap_or((0, 0))
+    fn stats(&self, py: Python<'_>) -> PyResult<(u64, u64)> {
+        let Some(r) = self.reader.as_deref() else {
+            return Ok((0, 0));
+        };
+        let s = lock(r, "EventReader").map_err(|e| e.into_py(py))?.stats();
+        Ok((s.messages, s.dropped))
     }
 
     /// The next chunk, or `None` at the end.
@@ -626,13 +669,16 @@ impl NativeEventReader {
         if self.done {
             return Ok(None);
         }
-        let Some(reader) = self.reader.as_deref_mut().map(unlocked) else {
+        let Some(reader) = self.reader.as_deref() else {
             return Ok(None);
         };
         let chunk = self.chunk_events;
         let pending = &mut self.pending;
         let done = &mut self.done;
         let events = compute(py, move || {
+            // Held through the decoding: a panic there poisons it, and the reader refuses
+            // every later call instead of going on from a state it left halfway.
+            let mut reader = lock(reader, "EventReader")?;
             while pending.len() < chunk {
                 match reader.next() {
                     Some(Ok(b)) => pending.extend_from_slice(&b.events),
@@ -670,11 +716,6 @@ impl NativeEventReader {
         self.pending.clear();
         self.done = true;
     }
-}
-
-/// The reader behind an exclusive reference, without locking.
-fn unlocked(m: &mut Mutex<Recording>) -> &mut Recording {
-    m.get_mut().unwrap_or_else(|p| p.into_inner())
 }
 
 /// `ereformer info --json` as a string, and the kind of the error that stopped the reading
@@ -921,9 +962,10 @@ impl NativeStream {
     }
 
     /// `[C, H, W]` of the network input.
-    fn input_shape(&self) -> (usize, usize, usize) {
-        let [c, h, w] = lock(&self.state).builder.output_shape();
-        (c, h, w)
+    fn input_shape(&self, py: Python<'_>) -> PyResult<(usize, usize, usize)> {
+        let st = lock(&self.state, "Stream").map_err(|e| e.into_py(py))?;
+        let [c, h, w] = st.builder.output_shape();
+        Ok((c, h, w))
     }
 
     fn push<'py>(
@@ -944,7 +986,7 @@ impl NativeStream {
 
     #[getter]
     fn finished(&self) -> bool {
-        lock(&self.state).finished
+        lock(&self.state, "Stream").map_or(true, |st| st.finished)
     }
 }
 
@@ -956,7 +998,7 @@ impl NativeStream {
     ) -> PyResult<Vec<FrameTuple<'py>>> {
         let engine = self.engine.get();
         let frames = compute(py, || {
-            let mut st = lock(&self.state);
+            let mut st = lock(&self.state, "Stream")?;
             if st.finished {
                 return Err(value_error(
                     "BinningError",
@@ -1141,9 +1183,13 @@ fn infer(
                 }
             };
             let mut guard = engine.engine()?;
-            engine.in_job.store(true, Ordering::Release);
+            let in_job = InJob::start(&engine.in_job);
             let summary = pipeline::run(input, &mut guard, config, &mut on_progress, cancel);
-            engine.in_job.store(false, Ordering::Release);
+            if summary.is_err() {
+                // A job that failed leaves the Model as a fresh one, never in a half state.
+                guard.reset();
+            }
+            drop(in_job);
             let summary = summary?;
             serde_json::to_string(&summary).map_err(|e| value_error("InternalError", e.to_string()))
         })

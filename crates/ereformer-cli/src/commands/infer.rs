@@ -465,7 +465,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             }
             eprintln!(
                 "{}{} bins → {} | {} events, {} dropped outside the sensor, {} outside the window, {} resets | step {:.1} ms mean, {:.1} ms p95 | {:.1} s",
-                if s.interrupted { "interrupted: " } else { "" },
+                if !s.complete {
+                    "INCOMPLETE: "
+                } else if s.interrupted {
+                    "interrupted: "
+                } else {
+                    ""
+                },
                 s.bins,
                 s.output.display(),
                 s.events,
@@ -498,6 +504,29 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                 summary.bins_per_s
             );
         }
+    }
+    let failed: Vec<_> = summary.streams.iter().filter(|s| !s.complete).collect();
+    if let Some(first) = failed.first() {
+        for s in &failed[1..] {
+            eprintln!(
+                "error: ereformer infer {}: {}",
+                s.input.display(),
+                pipeline::PipelineError::Incomplete(Box::new((*s).clone()))
+            );
+        }
+        if failed.len() < summary.streams.len() {
+            eprintln!(
+                "{} of {} streams completed",
+                summary.streams.len() - failed.len(),
+                summary.streams.len()
+            );
+        }
+        return Err(
+            anyhow::Error::new(pipeline::PipelineError::Incomplete(Box::new(
+                (*first).clone(),
+            )))
+            .context(format!("ereformer infer {}", first.input.display())),
+        );
     }
     if summary.interrupted {
         std::process::exit(130);

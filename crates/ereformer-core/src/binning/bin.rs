@@ -20,6 +20,8 @@ pub struct Bin {
     pub dropped_before_start: u64,
     pub dropped_after_end: u64,
     pub unbinned_after_last_stamp: u64,
+    /// Events past [`super::binner::MAX_BIN_EVENTS`] in this bin, counted and not stored.
+    pub dropped_over_capacity: u64,
 }
 
 impl Bin {

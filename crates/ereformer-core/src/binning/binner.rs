@@ -17,7 +17,14 @@ pub struct BinnerStats {
     pub dropped_before_start: u64,
     pub dropped_after_end: u64,
     pub unbinned_after_last_stamp: u64,
+    pub dropped_over_capacity: u64,
 }
+
+/// The most events one bin holds ([`Bin::events`], 16 bytes each: 256 MiB). No camera fills a
+/// bin that far (16.8 M events in 50 ms is 335 Mev/s, sustained), but a few kilobytes of
+/// compressed EVT3 vectors can claim hundreds of millions of events at one instant: beyond
+/// this the bin's events are counted in [`Bin::dropped_over_capacity`], not stored.
+pub const MAX_BIN_EVENTS: usize = 1 << 24;
 
 #[derive(Debug, Default)]
 struct Counters {
@@ -26,6 +33,7 @@ struct Counters {
     before_start: u64,
     after_end: u64,
     unbinned: u64,
+    over_capacity: u64,
 }
 
 #[derive(Debug)]
@@ -118,6 +126,11 @@ impl<I> Binner<I> {
             }
             BinningMode::Count { n } if *n == 0 => {
                 return Err(BinningError::Config("event count must be > 0".into()))
+            }
+            BinningMode::Count { n } if *n > MAX_BIN_EVENTS => {
+                return Err(BinningError::Config(format!(
+                    "event count {n} is more than a bin holds ({MAX_BIN_EVENTS})"
+                )))
             }
             BinningMode::Stamps(s) => {
                 for (i, w) in s.windows(2).enumerate() {
@@ -218,6 +231,7 @@ impl<I> Binner<I> {
             dropped_before_start: c.before_start,
             dropped_after_end: c.after_end,
             unbinned_after_last_stamp: c.unbinned,
+            dropped_over_capacity: c.over_capacity,
         };
         self.next_index += 1;
         self.stats.bins += 1;
@@ -319,11 +333,16 @@ impl<I> Binner<I> {
     }
 
     fn push(&mut self, ev: Event) {
-        if let Some(b) = self.open.as_mut() {
-            b.events.push(ev);
-        }
         self.t_max = Some(self.t_max.map_or(ev.t, |m| m.max(ev.t)));
         self.t_prev = Some(ev.t);
+        if let Some(b) = self.open.as_mut() {
+            if b.events.len() >= MAX_BIN_EVENTS {
+                self.counters.over_capacity += 1;
+                self.stats.dropped_over_capacity += 1;
+                return;
+            }
+            b.events.push(ev);
+        }
         self.stats.accepted += 1;
     }
 

@@ -12,6 +12,6 @@ mod config;
 mod error;
 
 pub use bin::Bin;
-pub use binner::{Binner, BinnerStats};
+pub use binner::{Binner, BinnerStats, MAX_BIN_EVENTS};
 pub use config::{BinningConfig, BinningMode};
 pub use error::BinningError;

@@ -77,6 +77,8 @@ pub enum DepthError {
     NotUtf8 { field: &'static str },
     #[error("sensor_msgs/Image: negative stamp {sec} s")]
     NegativeStamp { sec: i64 },
+    #[error("sensor_msgs/Image: stamp nanoseconds {nsec} are not below 10^9 (corrupt stamp)")]
+    BadNanoseconds { nsec: u32 },
     #[error("sensor_msgs/Image: encoding {encoding:?} is not a depth encoding (expected 32FC1 or 16UC1)")]
     NotDepth { encoding: String },
     #[error("sensor_msgs/Image {width}x{height} {encoding}: step {step} and {len} data bytes do not hold the image")]
@@ -220,6 +222,9 @@ pub fn decode_cdr(buf: &[u8]) -> Result<ImageMsg<'_>, DepthError> {
     if sec < 0 {
         return Err(DepthError::NegativeStamp { sec: sec as i64 });
     }
+    if nanosec >= 1_000_000_000 {
+        return Err(DepthError::BadNanoseconds { nsec: nanosec });
+    }
     let frame_id = c.string("header.frame_id", true)?;
     decode_body(c, sec as u64 * NS_PER_S + nanosec as u64, frame_id, true)
 }
@@ -236,6 +241,9 @@ pub fn decode_ros1(buf: &[u8]) -> Result<ImageMsg<'_>, DepthError> {
     let _seq = c.u32("header.seq")?;
     let sec = c.u32("header.stamp.secs")?;
     let nsec = c.u32("header.stamp.nsecs")?;
+    if nsec >= 1_000_000_000 {
+        return Err(DepthError::BadNanoseconds { nsec });
+    }
     let frame_id = c.string("header.frame_id", false)?;
     decode_body(c, sec as u64 * NS_PER_S + nsec as u64, frame_id, false)
 }

@@ -173,6 +173,8 @@ struct McapStream {
 struct StreamMessage {
     channel: ChannelInfo,
     data: Vec<u8>,
+    /// File offset of the message record, or of the chunk that holds it.
+    offset: u64,
 }
 
 impl McapStream {
@@ -196,6 +198,19 @@ impl McapStream {
             channels: HashMap::new(),
             truncated: false,
         })
+    }
+
+    /// Goes back to the record at `offset` of an MCAP file, keeping the schemas and channels
+    /// read before it; `false` for other containers, which can only restart.
+    fn resume_at(&mut self, path: &Path, offset: u64) -> Result<bool, EvalError> {
+        match &mut self.source {
+            ItemSource::Mcap(m) => {
+                *m = McapReader::open_at(path, Default::default(), offset)?;
+                self.truncated = false;
+                Ok(true)
+            }
+            ItemSource::Container(_) => Ok(false),
+        }
     }
 
     /// The next message whose topic passes `want`; `None` at the end of the file.
@@ -242,6 +257,7 @@ impl McapStream {
                             return Ok(Some(StreamMessage {
                                 channel: ch.clone(),
                                 data: m.data,
+                                offset: m.offset,
                             }));
                         }
                     }
@@ -556,16 +572,19 @@ enum MapSource {
 }
 
 /// The depth maps (metres) of one image topic of a recording, by position in stream order
-/// (the positions of [`DepthTopic::stamps_ns`]). Message containers are streamed front to back:
-/// asking for an earlier position than the last restarts the stream, which costs time, not
-/// memory; HDF5 ground truth reads the one map asked for. The last map is kept, so asking for
-/// it again is free.
+/// (the positions of [`DepthTopic::stamps_ns`]). Message containers are streamed front to back;
+/// asking for an earlier position than the last goes back to the MCAP chunk (or record) that
+/// holds it, so pairing maps whose stamps are out of order costs a chunk a map, not a pass over
+/// the file (ROS 1 bags and rosbag2 folders restart the stream). HDF5 ground truth reads the one
+/// map asked for. The last map is kept, so asking for it again is free.
 pub struct DepthTopicReader {
     path: PathBuf,
     topic: String,
     source: MapSource,
     /// Messages of the topic read so far.
     at: usize,
+    /// The file offset of each of those messages (its record's, or its chunk's).
+    offsets: Vec<u64>,
     cached: Option<(usize, Array2<f32>)>,
 }
 
@@ -580,6 +599,7 @@ impl DepthTopicReader {
             topic: topic.to_owned(),
             source,
             at: 0,
+            offsets: Vec::new(),
             cached: None,
         })
     }
@@ -599,8 +619,15 @@ impl DepthTopicReader {
                 MapSource::Hdf5(gt) => gt.maps.read(j)?,
                 MapSource::Messages(stream) => {
                     if j < self.at {
-                        *stream = McapStream::open(&self.path)?;
-                        self.at = 0;
+                        let offset = self.offsets[j];
+                        if stream.resume_at(&self.path, offset)? {
+                            // Offsets grow in file order: the chunk's first message of the topic.
+                            self.at = self.offsets.partition_point(|&o| o < offset);
+                        } else {
+                            *stream = McapStream::open(&self.path)?;
+                            self.at = 0;
+                        }
+                        self.offsets.truncate(self.at);
                     }
                     let topic = self.topic.clone();
                     let want = |c: &ChannelInfo| is_image_schema(&c.schema) && c.topic == topic;
@@ -610,6 +637,7 @@ impl DepthTopicReader {
                             reason: "file changed while reading".into(),
                         })?;
                         self.at += 1;
+                        self.offsets.push(msg.offset);
                         if self.at - 1 == j {
                             break depth_of(&self.path, &msg)?;
                         }
@@ -730,5 +758,41 @@ mod tests {
         let pairs = pair_by_stamp(&pred, &target, 60);
         assert_eq!(pairs, vec![(0, 0), (1, 0), (2, 1), (3, 2), (5, 1)]);
         assert!(pair_by_stamp(&pred, &[], 10).is_empty());
+    }
+
+    /// Maps asked for out of order (stamps that run backwards) come back right, the reader
+    /// going back chunk by chunk rather than from the start of the file.
+    #[test]
+    fn depth_maps_read_backwards_across_chunks() {
+        use crate::output::{create, DepthFrame, DepthWriter, OutputConfig, OutputFormat};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("depth.mcap");
+        let writer_config = OutputConfig::new(&path, OutputFormat::Mcap);
+        let mut writer = create(&writer_config).unwrap();
+        let n = 24u64;
+        for k in 0..n {
+            // 64 KiB of incompressible-ish depth per map: the file holds several chunks.
+            let depth = ndarray::Array2::from_shape_fn((128, 128), |(r, c)| {
+                1.0 + ((k * 7919 + r as u64 * 131 + c as u64 * 17) % 1000) as f32 / 7.0
+            });
+            // Stamps run backwards through the file.
+            let stamp = 1_000_000_000 + (n - k) * 50_000_000;
+            writer.write(&DepthFrame::new(k, stamp, depth)).unwrap();
+        }
+        writer.finish().unwrap();
+        let topic = scan_depth_topic(&path, None).unwrap();
+        assert_eq!(topic.stamps_ns.len(), n as usize);
+        let mut reader = DepthTopicReader::open(&path, &topic.topic).unwrap();
+        let last = reader.get(n as usize - 1).unwrap().clone();
+        assert!(
+            reader.offsets.windows(2).any(|w| w[0] != w[1]),
+            "one chunk only"
+        );
+        for j in (0..n as usize).rev() {
+            let map = reader.get(j).unwrap();
+            let want = 1.0 + ((j as u64 * 7919 + 3 * 131 + 5 * 17) % 1000) as f32 / 7.0;
+            assert_eq!(map[[3, 5]], want, "map {j}");
+        }
+        assert_eq!(reader.get(n as usize - 1).unwrap(), &last);
     }
 }

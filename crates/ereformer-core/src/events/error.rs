@@ -19,6 +19,14 @@ pub const SUPPORTED_ENCODINGS: &str = "evt3, libcaer_cmp, libcaer, mono, trigger
 pub const SUPPORTED_FORMATS: &str = "MCAP, rosbag2 folders (sqlite3 .db3 or split MCAP), ROS 1 \
 bag 2.0, Prophesee RAW (EVT 2.0, 2.1, 3.0) and DAT, iniVation AEDAT 4, HDF5 (DSEC and MVSEC layouts)";
 
+/// The widest sensor side the engine accepts. The largest event sensors built are 1280 x 960;
+/// 8192 leaves room for any of them while refusing a corrupt or hostile size before anything
+/// is allocated from it.
+pub const MAX_SENSOR_SIDE: u32 = 8192;
+
+/// The most pixels a sensor may have (4096 x 4096): a frame of f32 per channel is 64 MiB.
+pub const MAX_SENSOR_PIXELS: u64 = 1 << 24;
+
 /// Supported channel message encodings (spec §1.5).
 pub const SUPPORTED_MESSAGE_ENCODINGS: &str = "cdr, ros1";
 
@@ -159,6 +167,19 @@ pub enum EventsError {
         source: DecodeError,
     },
 
+    /// A stated sensor size beyond [`MAX_SENSOR_SIDE`] or [`MAX_SENSOR_PIXELS`].
+    #[error(
+        "{file}: topic {topic:?}, offset {offset}: a {width}x{height} sensor is beyond the engine's \
+         limit ({MAX_SENSOR_SIDE} pixels a side, {MAX_SENSOR_PIXELS} in all): the size is corrupt"
+    )]
+    SensorTooLarge {
+        file: PathBuf,
+        topic: String,
+        offset: u64,
+        width: u32,
+        height: u32,
+    },
+
     /// The file's content matches none of the formats the engine reads.
     #[error(
         "{file}: not a recording this engine reads ({reason}); formats read: {SUPPORTED_FORMATS}"
@@ -228,6 +249,7 @@ impl EventsError {
             EventsError::BigEndian { .. } => "big_endian",
             EventsError::Message { .. } => "corrupt_message",
             EventsError::UnknownFormat { .. } => "unknown_format",
+            EventsError::SensorTooLarge { .. } => "sensor_too_large",
             EventsError::Format { kind, .. } => kind,
         }
     }
@@ -246,6 +268,7 @@ impl EventsError {
             | EventsError::UnsupportedEncoding { offset, .. }
             | EventsError::BigEndian { offset, .. }
             | EventsError::Message { offset, .. }
+            | EventsError::SensorTooLarge { offset, .. }
             | EventsError::Format { offset, .. } => Some(*offset),
             _ => None,
         }

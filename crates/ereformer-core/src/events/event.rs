@@ -1,5 +1,12 @@
 //! Decoded events and triggers (spec `event-formats.md` §4, `event-representations.md` §1).
 
+/// The most CD events (and, apart, the most triggers) one batch of any reader holds: batches
+/// are cut at this size even inside one message, AEDAT4 packet or HDF5 chunk, so a unit that
+/// packs millions of events (a few KB of EVT3 vectors compress to megabytes of words) still
+/// decodes in bounded memory. A payload decoder may overshoot by what one feed of
+/// `PAYLOAD_FEED_BYTES` makes (at most 6 events a byte, EVT3's 12-event vectors).
+pub const MAX_BATCH_EVENTS: usize = 1 << 16;
+
 /// One change-detection (CD) event.
 ///
 /// `t` is in microseconds in the convention of spec §4 (EVT3: sensor time with wraps; libcaer,
@@ -29,6 +36,8 @@ pub struct EventSink {
     pub events: Vec<Event>,
     pub triggers: Vec<Trigger>,
     pub dropped: u64,
+    /// Time words the decoder did not believe (see [`EventBatch::time_jumps`]).
+    pub time_jumps: u64,
 }
 
 impl EventSink {
@@ -36,6 +45,7 @@ impl EventSink {
         self.events.clear();
         self.triggers.clear();
         self.dropped = 0;
+        self.time_jumps = 0;
     }
 
     /// Pushes a CD event, or counts it as dropped if it lies outside `width` x `height`.
@@ -72,4 +82,8 @@ pub struct EventBatch {
     pub triggers: Vec<Trigger>,
     /// CD events discarded by the decoder for being outside `width` x `height`.
     pub dropped: u64,
+    /// Time words that jump where no camera's clock goes (an EVT3 TIME_HIGH far from the one
+    /// before it): a single corrupt word must not shift every later time, so it is counted and
+    /// reported rather than believed.
+    pub time_jumps: u64,
 }

@@ -40,6 +40,8 @@ pub struct EventCounts {
     pub last_t_us: Option<i64>,
     /// CD events discarded for lying outside the sensor.
     pub dropped: u64,
+    /// Time words not believed (a corrupt EVT3 TIME_HIGH): see `EventBatch::time_jumps`.
+    pub time_jumps: u64,
     pub frame_id: Option<String>,
     /// `(last - first)` in seconds.
     pub duration_s: Option<f64>,
@@ -278,6 +280,7 @@ impl EventCounts {
         self.off += b.events.len() as u64 - on;
         self.triggers += b.triggers.len() as u64;
         self.dropped += b.dropped;
+        self.time_jumps += b.time_jumps;
         self.width = Some(b.width);
         self.height = Some(b.height);
         if let Some(first) = b.events.first() {
@@ -418,9 +421,13 @@ impl TopicWalk {
             let Some(decoder) = acc.decoder.as_mut() else {
                 continue;
             };
-            match decoder.decode(&msg) {
-                Ok(b) => acc.counts.add(&b),
-                Err(e) => return Some(e),
+            let mut part = Some(decoder.decode(msg));
+            while let Some(batch) = part {
+                match batch {
+                    Ok(b) => acc.counts.add(&b),
+                    Err(e) => return Some(e),
+                }
+                part = decoder.next_part();
             }
         }
     }

@@ -221,6 +221,17 @@ impl McapDecoder {
         }
     }
 
+    /// A decoder that starts at the record at file offset `offset` of a file whose magic and
+    /// earlier records were read before (a reader going back to a chunk it has passed): feed
+    /// it the file's bytes from `offset` on.
+    pub fn resume_at(name: &Path, end: FileEnd, opts: McapOptions, offset: u64) -> Self {
+        Self {
+            state: State::Records,
+            pos: offset,
+            ..Self::new(name, end, opts)
+        }
+    }
+
     /// Appends the next bytes of the file.
     pub fn feed(&mut self, bytes: &[u8]) {
         if self.start > 0 && self.start >= self.buf.len() / 2 {
@@ -584,6 +595,25 @@ impl McapReader<std::io::BufReader<std::fs::File>> {
             std::io::BufReader::with_capacity(READ_SIZE, std::fs::File::open(path).map_err(io)?);
         let end = FileEnd::probe(&mut f).map_err(io)?;
         Ok(Self::with_end(f, path, end, opts))
+    }
+
+    /// Opens a file on disk at the record at `offset` (a record offset an earlier reader of
+    /// the same file reported, e.g. [`MessageRecord::offset`]): going back costs one chunk,
+    /// not the whole file before it.
+    pub fn open_at(path: &Path, opts: McapOptions, offset: u64) -> Result<Self, EventsError> {
+        let io = |source| EventsError::Io {
+            file: path.to_path_buf(),
+            source,
+        };
+        let mut f =
+            std::io::BufReader::with_capacity(READ_SIZE, std::fs::File::open(path).map_err(io)?);
+        let end = FileEnd::probe(&mut f).map_err(io)?;
+        f.seek(std::io::SeekFrom::Start(offset)).map_err(io)?;
+        Ok(Self {
+            src: f,
+            dec: McapDecoder::resume_at(path, end, opts, offset),
+            scratch: Vec::new(),
+        })
     }
 }
 

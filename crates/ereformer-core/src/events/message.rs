@@ -78,6 +78,20 @@ pub struct EventArrayHeader<'a> {
     pub width: u32,
 }
 
+/// A ROS time's nanoseconds field: below 10^9, or the time is corrupt (a value past it would
+/// move the stamp by up to 4 s without a trace).
+fn nanoseconds(field: &'static str, at: usize, nsec: u32) -> Result<u32, DecodeError> {
+    if nsec < 1_000_000_000 {
+        Ok(nsec)
+    } else {
+        Err(DecodeError::Invalid {
+            field,
+            at,
+            reason: format!("{nsec} ns is not below 10^9"),
+        })
+    }
+}
+
 fn stamp_ns(sec: i64, nsec: u32) -> i64 {
     sec.saturating_mul(1_000_000_000)
         .saturating_add(nsec as i64)
@@ -113,7 +127,9 @@ impl<'a> FieldReader<'a> for CdrReader<'a> {
     }
     fn header(&mut self) -> Result<(i64, &'a str), DecodeError> {
         let sec = self.i32("header.stamp.sec")?;
+        let at = self.position();
         let nsec = CdrReader::u32(self, "header.stamp.nanosec")?;
+        let nsec = nanoseconds("header.stamp.nanosec", at, nsec)?;
         let frame_id = CdrReader::string(self, "header.frame_id")?;
         Ok((stamp_ns(sec as i64, nsec), frame_id))
     }
@@ -138,7 +154,9 @@ impl<'a> FieldReader<'a> for Ros1Reader<'a> {
     fn header(&mut self) -> Result<(i64, &'a str), DecodeError> {
         let _seq = Ros1Reader::u32(self, "header.seq")?;
         let sec = Ros1Reader::u32(self, "header.stamp.secs")?;
+        let at = self.position();
         let nsec = Ros1Reader::u32(self, "header.stamp.nsecs")?;
+        let nsec = nanoseconds("header.stamp.nsecs", at, nsec)?;
         let frame_id = Ros1Reader::string(self, "header.frame_id")?;
         Ok((stamp_ns(sec as i64, nsec), frame_id))
     }
@@ -212,7 +230,9 @@ pub fn parse_event_array<'a>(
                 let x = r.u16("events[].x")?;
                 let y = r.u16("events[].y")?;
                 let s = r.i32("events[].ts.sec")?;
+                let at = r.position();
                 let ns = r.u32("events[].ts.nanosec")?;
+                let ns = nanoseconds("events[].ts.nanosec", at, ns)?;
                 let p = r.bool("events[].polarity")?;
                 sink.push_checked(
                     event_time_us(s as i64, ns),
@@ -238,6 +258,7 @@ pub fn parse_event_array<'a>(
                 let y = u16::from_le_bytes([e[2], e[3]]);
                 let s = u32::from_le_bytes([e[4], e[5], e[6], e[7]]);
                 let ns = u32::from_le_bytes([e[8], e[9], e[10], e[11]]);
+                let ns = nanoseconds("events[].ts.nsec", at + i * 13 + 8, ns)?;
                 let p = match e[12] {
                     0 => false,
                     1 => true,

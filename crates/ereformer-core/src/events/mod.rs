@@ -50,7 +50,7 @@ pub use error::{
     DecodeError, EventsError, SUPPORTED_ENCODINGS, SUPPORTED_FORMATS, SUPPORTED_MESSAGE_ENCODINGS,
     SUPPORTED_TYPES,
 };
-pub use event::{Event, EventBatch, EventSink, Trigger};
+pub use event::{Event, EventBatch, EventSink, Trigger, MAX_BATCH_EVENTS};
 pub use info::{file_info, FileInfo, InfoOptions, InfoOutcome, TopicInfo};
 pub use mcap_reader::{McapDecoder, McapEvent, McapOptions, McapReader, Warning};
 pub use reader::{EventReader, ReaderOptions, ReaderStats};

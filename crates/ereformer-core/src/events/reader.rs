@@ -36,6 +36,8 @@ pub struct ReaderStats {
     pub triggers: u64,
     /// CD events outside the sensor size declared by their message.
     pub dropped: u64,
+    /// Time words not believed ([`crate::events::EventBatch::time_jumps`]).
+    pub time_jumps: u64,
     pub skipped_chunks: u64,
 }
 
@@ -341,7 +343,7 @@ impl<R: Read> EventReader<R> {
                 continue;
             }
             let mut decoder = TopicDecoder::new(name, meta.clone())?;
-            let first = decoder.decode(&msg)?;
+            let first = decoder.decode(msg)?;
             let mut reader = Self::with_parts(
                 MessageSource::Mcap(mcap),
                 registry,
@@ -461,11 +463,13 @@ impl<R: Read> EventReader<R> {
         Ok(())
     }
 
+    /// Counts a batch; a message's later batches ([`TopicDecoder::next_part`]) count no message.
     fn account(&mut self, b: &EventBatch) {
-        self.stats.messages += 1;
+        self.stats.messages = self.decoder.messages();
         self.stats.events += b.events.len() as u64;
         self.stats.triggers += b.triggers.len() as u64;
         self.stats.dropped += b.dropped;
+        self.stats.time_jumps += b.time_jumps;
         if self.first_stamp_minus_first_t.is_none() {
             if let Some(e) = b.events.first() {
                 self.first_stamp_minus_first_t = Some(b.header_stamp_ns.div_euclid(1000) - e.t);
@@ -504,6 +508,18 @@ impl<R: Read> EventReader<R> {
         if let Some(b) = self.peeked.take() {
             return Some(Ok(b));
         }
+        if let Some(part) = self.decoder.next_part() {
+            return Some(match part {
+                Ok(b) => {
+                    self.account(&b);
+                    Ok(b)
+                }
+                Err(e) => {
+                    self.done = true;
+                    Err(e)
+                }
+            });
+        }
         if self.done {
             return None;
         }
@@ -527,7 +543,7 @@ impl<R: Read> EventReader<R> {
             if !self.is_chosen(msg.channel_id) {
                 continue;
             }
-            match self.decoder.decode(&msg) {
+            match self.decoder.decode(msg) {
                 Ok(b) => {
                     self.account(&b);
                     return Some(Ok(b));

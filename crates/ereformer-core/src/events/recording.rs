@@ -315,14 +315,24 @@ impl Recording {
 
     /// Recoveries so far: truncation, skipped chunks, a derived sensor size.
     pub fn warnings(&mut self) -> Vec<Warning> {
-        match &mut self.source {
+        let mut warnings = match &mut self.source {
             Source::Messages(r) => r.warnings().to_vec(),
             Source::Direct(d) => {
                 let new = d.stream.take_warnings();
                 d.warnings.extend(new);
                 d.warnings.clone()
             }
+        };
+        let jumps = self.stats().time_jumps;
+        if jumps > 0 {
+            warnings.push(Warning::Other(format!(
+                "{}: {jumps} time word(s) jumped by more than a camera's clock can (corrupt \
+                 TIME_HIGH words?); they were not taken as time wraps, and events stamped \
+                 out of order are dropped",
+                self.file().display()
+            )));
         }
+        warnings
     }
 
     /// The path used in messages.
@@ -384,6 +394,13 @@ impl DirectReader {
                 (size, false)
             }
         };
+        crate::events::topic::check_sensor_size(
+            path,
+            description.stream.as_deref().unwrap_or(""),
+            0,
+            sensor.0,
+            sensor.1,
+        )?;
         Ok(Self {
             stream,
             description,
@@ -430,6 +447,7 @@ impl DirectReader {
         self.stats.events += batch.events.len() as u64;
         self.stats.triggers += batch.triggers.len() as u64;
         self.stats.dropped += batch.dropped;
+        self.stats.time_jumps += batch.time_jumps;
         Ok(Some(batch))
     }
 

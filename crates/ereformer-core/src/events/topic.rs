@@ -3,9 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use super::codecs::{PacketContext, PayloadCodec, PayloadEncoding};
-use super::error::{DecodeError, EventsError};
-use super::event::{EventBatch, EventSink};
+use super::codecs::{PacketContext, PayloadCodec, PayloadDecoder, PayloadEncoding};
+use super::error::{DecodeError, EventsError, MAX_SENSOR_PIXELS, MAX_SENSOR_SIDE};
+use super::event::{EventBatch, EventSink, MAX_BATCH_EVENTS};
 use super::mcap_reader::MessageRecord;
 use super::message::{parse_event_array, parse_event_packet, MessageKind, Serialization};
 
@@ -80,8 +80,27 @@ pub fn select_topic(
     }
 }
 
+/// Payload bytes handed to the codec at a time, so a batch can stop near
+/// [`MAX_BATCH_EVENTS`] inside a message (4 KiB make at most 24,576 EVT3 events).
+pub const PAYLOAD_FEED_BYTES: usize = 4096;
+
+/// The rest of an EventPacket's payload, while a message with more events than one batch
+/// holds is decoded batch by batch.
+#[derive(Debug, Clone)]
+struct PendingPayload {
+    msg: MessageRecord,
+    /// Where the undecoded payload bytes lie in `msg.data`.
+    next: usize,
+    end: usize,
+    stamp_ns: i64,
+    width: u32,
+    height: u32,
+}
+
 /// Decodes the messages of one event topic in stream order, keeping the payload decoder's
-/// state across them.
+/// state across them. A message yields one [`EventBatch`], or several of at most about
+/// [`MAX_BATCH_EVENTS`] events when its payload holds more ([`Self::decode`], then
+/// [`Self::next_part`] until `None`), so memory follows the batch, not the message.
 #[derive(Debug, Clone)]
 pub struct TopicDecoder {
     file: PathBuf,
@@ -92,6 +111,7 @@ pub struct TopicDecoder {
     messages: u64,
     frame_id: Option<String>,
     sensor: Option<(u32, u32)>,
+    pending: Option<PendingPayload>,
 }
 
 impl TopicDecoder {
@@ -121,6 +141,7 @@ impl TopicDecoder {
             messages: 0,
             frame_id: None,
             sensor: None,
+            pending: None,
         })
     }
 
@@ -146,6 +167,7 @@ impl TopicDecoder {
         self.sensor
     }
 
+    /// Messages begun so far.
     pub fn messages(&self) -> u64 {
         self.messages
     }
@@ -159,10 +181,13 @@ impl TopicDecoder {
         }
     }
 
-    /// Decodes one message of this topic.
-    pub fn decode(&mut self, msg: &MessageRecord) -> Result<EventBatch, EventsError> {
-        let mut sink = EventSink::default();
-        let (stamp_ns, width, height) = match self.kind {
+    /// Decodes one message of this topic: its first batch. When the message holds more events
+    /// than a batch, [`Self::next_part`] gives the rest; a new message may only be decoded
+    /// once it returns `None` (the payload decoder's state runs through both).
+    pub fn decode(&mut self, msg: MessageRecord) -> Result<EventBatch, EventsError> {
+        debug_assert!(self.pending.is_none(), "a message's rest was not decoded");
+        self.pending = None;
+        match self.kind {
             MessageKind::EventPacket => {
                 let p = parse_event_packet(&msg.data, self.ser)
                     .map_err(|e| self.msg_err(msg.offset, e))?;
@@ -182,6 +207,7 @@ impl TopicDecoder {
                         offset: msg.offset,
                     });
                 }
+                check_sensor_size(&self.file, &self.meta.topic, msg.offset, p.width, p.height)?;
                 if self.codec.as_ref().map(|c| c.encoding()) != Some(encoding) {
                     self.codec = Some(PayloadCodec::new(encoding));
                 }
@@ -191,29 +217,90 @@ impl TopicDecoder {
                     height: p.height,
                 };
                 if let Some(codec) = self.codec.as_mut() {
-                    // Reserve for a typical density; EVT3 packs up to 12 events in 2 bytes but
-                    // that is rare, and a Vec grows anyway.
-                    sink.events.reserve(p.events.len() / 2);
-                    let res = codec.decode_message(&ctx, p.events, &mut sink);
-                    res.map_err(|e| self.msg_err(msg.offset, e))?;
+                    codec.begin_message(&ctx);
                 }
                 if self.frame_id.as_deref() != Some(p.frame_id) {
                     self.frame_id = Some(p.frame_id.to_string());
                 }
-                (p.stamp_ns, p.width, p.height)
+                // The payload is a sub-slice of the message: its place, to decode it in parts.
+                let next = p.events.as_ptr() as usize - msg.data.as_ptr() as usize;
+                let pending = PendingPayload {
+                    next,
+                    end: next + p.events.len(),
+                    stamp_ns: p.stamp_ns,
+                    width: p.width,
+                    height: p.height,
+                    msg,
+                };
+                self.sensor = Some((pending.width, pending.height));
+                self.messages += 1;
+                self.decode_payload(pending)
             }
             MessageKind::EventArray => {
+                let mut sink = EventSink::default();
                 let h = parse_event_array(&msg.data, self.ser, &mut sink)
                     .map_err(|e| self.msg_err(msg.offset, e))?;
+                check_sensor_size(&self.file, &self.meta.topic, msg.offset, h.width, h.height)?;
                 if self.frame_id.as_deref() != Some(h.frame_id) {
                     self.frame_id = Some(h.frame_id.to_string());
                 }
-                (h.stamp_ns, h.width, h.height)
+                let (stamp_ns, width, height) = (h.stamp_ns, h.width, h.height);
+                self.sensor = Some((width, height));
+                self.messages += 1;
+                Ok(self.batch(&msg, stamp_ns, width, height, sink))
             }
-        };
-        self.sensor = Some((width, height));
-        let batch = EventBatch {
-            message_index: self.messages,
+        }
+    }
+
+    /// The next batch of the message [`Self::decode`] began, if its payload held more events
+    /// than one batch; `None` once the message is done.
+    pub fn next_part(&mut self) -> Option<Result<EventBatch, EventsError>> {
+        let pending = self.pending.take()?;
+        Some(self.decode_payload(pending))
+    }
+
+    /// Feeds the payload to the codec until the batch is full or the payload ends.
+    fn decode_payload(&mut self, mut p: PendingPayload) -> Result<EventBatch, EventsError> {
+        let mut sink = EventSink::default();
+        let remaining = p.end - p.next;
+        // A typical density, never more than a batch: the header's length is the file's word.
+        sink.events.reserve((remaining / 2).min(MAX_BATCH_EVENTS));
+        if let Some(codec) = self.codec.as_mut() {
+            while p.next < p.end
+                && sink.events.len() < MAX_BATCH_EVENTS
+                && sink.triggers.len() < MAX_BATCH_EVENTS
+            {
+                let n = PAYLOAD_FEED_BYTES.min(p.end - p.next);
+                let fed = codec.feed(&p.msg.data[p.next..p.next + n], &mut sink);
+                p.next += n;
+                if let Err(e) = fed {
+                    codec.end_message();
+                    return Err(self.msg_err(p.msg.offset, e));
+                }
+            }
+            if p.next == p.end {
+                codec.end_message();
+            }
+        } else {
+            p.next = p.end;
+        }
+        let batch = self.batch(&p.msg, p.stamp_ns, p.width, p.height, sink);
+        if p.next < p.end {
+            self.pending = Some(p);
+        }
+        Ok(batch)
+    }
+
+    fn batch(
+        &self,
+        msg: &MessageRecord,
+        stamp_ns: i64,
+        width: u32,
+        height: u32,
+        sink: EventSink,
+    ) -> EventBatch {
+        EventBatch {
+            message_index: self.messages - 1,
             offset: msg.offset,
             log_time_ns: msg.log_time,
             header_stamp_ns: stamp_ns,
@@ -222,10 +309,34 @@ impl TopicDecoder {
             events: sink.events,
             triggers: sink.triggers,
             dropped: sink.dropped,
-        };
-        self.messages += 1;
-        Ok(batch)
+            time_jumps: sink.time_jumps,
+        }
     }
+}
+
+/// Refuses a sensor size no camera has before anything is sized from it: tensors, histograms
+/// and the network's grids all follow the sensor, so a header claiming 100000 x 100000 would
+/// otherwise ask for hundreds of gigabytes.
+pub fn check_sensor_size(
+    file: &Path,
+    topic: &str,
+    offset: u64,
+    width: u32,
+    height: u32,
+) -> Result<(), EventsError> {
+    if width > MAX_SENSOR_SIDE
+        || height > MAX_SENSOR_SIDE
+        || u64::from(width) * u64::from(height) > MAX_SENSOR_PIXELS
+    {
+        return Err(EventsError::SensorTooLarge {
+            file: file.to_path_buf(),
+            topic: topic.to_owned(),
+            offset,
+            width,
+            height,
+        });
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -15,8 +15,8 @@ use ::mcap::{Compression, WriteOptions, Writer};
 
 use super::preview::{compose, PreviewStyle};
 use super::{
-    check_shapes, check_units, metres_to_millimetres, DepthFrame, DepthUnits, DepthWriter,
-    OutputConfig, OutputError, OutputFormat, Progress, Summary,
+    check_shapes, check_units, metres_to_millimetres, Completion, DepthFrame, DepthUnits,
+    DepthWriter, OutputConfig, OutputError, OutputFormat, Progress, Summary,
 };
 use crate::atomic::PartialFile;
 use crate::depth::image_msg::{encode_cdr, ImageMsg, IMAGE_ROS2MSG, IMAGE_SCHEMA_NAME};
@@ -32,6 +32,8 @@ pub struct McapDepthWriter {
     depth_channel: u16,
     preview_channel: Option<u16>,
     progress: Progress,
+    /// The `ereformer_depth` metadata, completed on close.
+    metadata: BTreeMap<String, String>,
 }
 
 impl McapDepthWriter {
@@ -42,10 +44,10 @@ impl McapDepthWriter {
             path: config.path.clone(),
             source,
         };
-        // Metadata first: written after add_schema it would close a chunk holding only the
-        // schema and channels, a chunk without messages.
+        // The `ereformer_depth` metadata record is written on close, after the messages, so it
+        // can say whether they are the whole job.
         let n = config.normalization;
-        let meta: BTreeMap<String, String> = [
+        let metadata: BTreeMap<String, String> = [
             ("topic", config.topic.clone()),
             (
                 "encoding",
@@ -61,12 +63,6 @@ impl McapDepthWriter {
         .into_iter()
         .map(|(k, v)| (k.to_owned(), v))
         .collect();
-        writer
-            .write_metadata(&Metadata {
-                name: "ereformer_depth".to_owned(),
-                metadata: meta,
-            })
-            .map_err(err)?;
         let schema = writer
             .add_schema(IMAGE_SCHEMA_NAME, "ros2msg", IMAGE_ROS2MSG.as_bytes())
             .map_err(err)?;
@@ -90,6 +86,7 @@ impl McapDepthWriter {
             depth_channel,
             preview_channel,
             progress: Progress::default(),
+            metadata,
         })
     }
 
@@ -175,16 +172,32 @@ impl DepthWriter for McapDepthWriter {
         Ok(())
     }
 
-    fn finish(self) -> Result<Summary, OutputError> {
+    fn close(self, completion: &Completion) -> Result<Summary, OutputError> {
         let McapDepthWriter {
-            writer,
+            mut writer,
             partial,
             progress,
             config,
+            mut metadata,
             ..
         } = self;
+        let complete = *completion == Completion::Complete;
+        metadata.insert("complete".to_owned(), complete.to_string());
+        metadata.insert("frames".to_owned(), progress.frames().to_string());
+        if let Completion::Incomplete { error } = completion {
+            metadata.insert("error".to_owned(), error.clone());
+        }
+        writer
+            .write_metadata(&Metadata {
+                name: "ereformer_depth".to_owned(),
+                metadata,
+            })
+            .map_err(|source| OutputError::Mcap {
+                path: config.path.clone(),
+                source,
+            })?;
         let path = commit_mcap(writer, partial, &config.path)?;
-        Ok(progress.summary(path, OutputFormat::Mcap))
+        Ok(progress.summary(path, OutputFormat::Mcap, completion))
     }
 }
 

@@ -32,6 +32,7 @@ pub use self::mcap::McapDepthWriter;
 pub use self::npy::NpyWriter;
 pub use self::png16::Png16Writer;
 pub use self::preview::{PreviewStyle, PreviewWriter};
+use crate::atomic::PartialDir;
 pub use crate::depth::DepthFrame;
 use crate::depth::DepthNormalization;
 
@@ -140,7 +141,22 @@ pub struct Summary {
     pub frames: u64,
     pub first_stamp_ns: Option<u64>,
     pub last_stamp_ns: Option<u64>,
+    /// Whether the output holds its whole job (see [`Completion`]).
+    pub complete: bool,
 }
+
+/// Whether an output holds every frame of its job. A job that fails midway still commits the
+/// frames it finished, marked incomplete with the error: in MCAP the `ereformer_depth`
+/// metadata record's `complete` = `false` and `error`; in a folder an [`INCOMPLETE_MARKER`]
+/// file holding the error.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Completion {
+    Complete,
+    Incomplete { error: String },
+}
+
+/// The file a folder output holds when its job did not finish (its content: the error).
+pub const INCOMPLETE_MARKER: &str = "INCOMPLETE";
 
 /// Errors of the output layer.
 #[derive(Debug, thiserror::Error)]
@@ -206,7 +222,16 @@ impl From<crate::atomic::AtomicError> for OutputError {
 
 pub trait DepthWriter {
     fn write(&mut self, frame: &DepthFrame) -> Result<(), OutputError>;
-    fn finish(self) -> Result<Summary, OutputError>;
+    /// Commits the output with the frames written so far, saying whether they are the whole
+    /// job.
+    fn close(self, completion: &Completion) -> Result<Summary, OutputError>;
+    /// Commits a whole output.
+    fn finish(self) -> Result<Summary, OutputError>
+    where
+        Self: Sized,
+    {
+        self.close(&Completion::Complete)
+    }
 }
 
 /// Any of the writers, chosen at run time by [`create`].
@@ -237,12 +262,12 @@ impl DepthWriter for AnyDepthWriter {
             AnyDepthWriter::Preview(w) => w.write(frame),
         }
     }
-    fn finish(self) -> Result<Summary, OutputError> {
+    fn close(self, completion: &Completion) -> Result<Summary, OutputError> {
         match self {
-            AnyDepthWriter::Mcap(w) => (*w).finish(),
-            AnyDepthWriter::Npy(w) => w.finish(),
-            AnyDepthWriter::Png16(w) => w.finish(),
-            AnyDepthWriter::Preview(w) => w.finish(),
+            AnyDepthWriter::Mcap(w) => (*w).close(completion),
+            AnyDepthWriter::Npy(w) => w.close(completion),
+            AnyDepthWriter::Png16(w) => w.close(completion),
+            AnyDepthWriter::Preview(w) => w.close(completion),
         }
     }
 }
@@ -286,6 +311,10 @@ impl Progress {
         }
     }
 
+    pub(crate) fn frames(&self) -> u64 {
+        self.frames
+    }
+
     pub(crate) fn record(&mut self, frame: &DepthFrame) {
         self.frames += 1;
         self.first_stamp_ns.get_or_insert(frame.stamp_ns);
@@ -294,20 +323,43 @@ impl Progress {
         let _ = writeln!(self.timestamps, "{:010} {}", frame.index, frame.stamp_ns);
     }
 
-    pub(crate) fn summary(&self, path: PathBuf, format: OutputFormat) -> Summary {
+    pub(crate) fn summary(
+        &self,
+        path: PathBuf,
+        format: OutputFormat,
+        completion: &Completion,
+    ) -> Summary {
         Summary {
             path,
             format,
             frames: self.frames,
             first_stamp_ns: self.first_stamp_ns,
             last_stamp_ns: self.last_stamp_ns,
+            complete: *completion == Completion::Complete,
         }
     }
 
-    /// Writes `timestamps.txt` into a staged folder.
-    pub(crate) fn write_timestamps(&self, dir: &Path) -> Result<(), OutputError> {
-        let path = dir.join("timestamps.txt");
-        std::fs::write(&path, &self.timestamps).map_err(|source| OutputError::Io { path, source })
+    /// Closes a folder output: `timestamps.txt`, the [`INCOMPLETE_MARKER`] if the job did not
+    /// finish, then the synced folder is renamed onto its name.
+    pub(crate) fn commit_folder(
+        &self,
+        dir: PartialDir,
+        format: OutputFormat,
+        completion: &Completion,
+    ) -> Result<Summary, OutputError> {
+        let io = |path: PathBuf| move |source| OutputError::Io { path, source };
+        let path = dir.path().join("timestamps.txt");
+        std::fs::write(&path, &self.timestamps).map_err(io(path.clone()))?;
+        if let Completion::Incomplete { error } = completion {
+            let path = dir.path().join(INCOMPLETE_MARKER);
+            let text = format!(
+                "This output holds the first {} frames of its job only: {error}\n",
+                self.frames
+            );
+            std::fs::write(&path, text).map_err(io(path.clone()))?;
+        }
+        let path = dir.commit()?;
+        Ok(self.summary(path, format, completion))
     }
 }
 

@@ -11,8 +11,8 @@ use std::io::BufWriter;
 use ndarray_npy::WriteNpyExt;
 
 use super::{
-    check_shapes, check_units, frame_file_name, DepthFrame, DepthUnits, DepthWriter, OutputConfig,
-    OutputError, OutputFormat, Progress, Summary,
+    check_shapes, check_units, frame_file_name, Completion, DepthFrame, DepthUnits, DepthWriter,
+    OutputConfig, OutputError, OutputFormat, Progress, Summary,
 };
 use crate::atomic::PartialDir;
 
@@ -61,9 +61,8 @@ impl DepthWriter for NpyWriter {
         Ok(())
     }
 
-    fn finish(self) -> Result<Summary, OutputError> {
-        self.progress.write_timestamps(self.dir.path())?;
-        let path = self.dir.commit()?;
-        Ok(self.progress.summary(path, OutputFormat::Npy))
+    fn close(self, completion: &Completion) -> Result<Summary, OutputError> {
+        self.progress
+            .commit_folder(self.dir, OutputFormat::Npy, completion)
     }
 }

@@ -4,8 +4,8 @@
 
 use super::preview::write_png;
 use super::{
-    check_shapes, check_units, frame_file_name, metres_to_millimetres, DepthFrame, DepthUnits,
-    DepthWriter, OutputConfig, OutputError, OutputFormat, Progress, Summary,
+    check_shapes, check_units, frame_file_name, metres_to_millimetres, Completion, DepthFrame,
+    DepthUnits, DepthWriter, OutputConfig, OutputError, OutputFormat, Progress, Summary,
 };
 use crate::atomic::PartialDir;
 
@@ -51,9 +51,8 @@ impl DepthWriter for Png16Writer {
         Ok(())
     }
 
-    fn finish(self) -> Result<Summary, OutputError> {
-        self.progress.write_timestamps(self.dir.path())?;
-        let path = self.dir.commit()?;
-        Ok(self.progress.summary(path, OutputFormat::Png16))
+    fn close(self, completion: &Completion) -> Result<Summary, OutputError> {
+        self.progress
+            .commit_folder(self.dir, OutputFormat::Png16, completion)
     }
 }

@@ -14,7 +14,7 @@ use std::path::Path;
 use ndarray::{ArrayView2, ArrayView3};
 
 use super::{
-    check_shapes, frame_file_name, DepthFrame, DepthWriter, OutputConfig, OutputError,
+    check_shapes, frame_file_name, Completion, DepthFrame, DepthWriter, OutputConfig, OutputError,
     OutputFormat, Progress, Summary,
 };
 use crate::atomic::PartialDir;
@@ -320,10 +320,9 @@ impl DepthWriter for PreviewWriter {
         Ok(())
     }
 
-    fn finish(self) -> Result<Summary, OutputError> {
-        self.progress.write_timestamps(self.dir.path())?;
-        let path = self.dir.commit()?;
-        Ok(self.progress.summary(path, OutputFormat::Preview))
+    fn close(self, completion: &Completion) -> Result<Summary, OutputError> {
+        self.progress
+            .commit_folder(self.dir, OutputFormat::Preview, completion)
     }
 }
 

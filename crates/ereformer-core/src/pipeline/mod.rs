@@ -11,6 +11,11 @@
 //! `--batch N`). A stream that ends (or reaches `max_bins`) drops out of the batch
 //! ([`Engine::retain_elements`]) and the others go on at the smaller batch; a reset (a gap in
 //! the events) resets only its own element ([`Engine::reset_element`]).
+//!
+//! Finished work is never lost: an error midway (a damaged chunk, a corrupt message, a failed
+//! write) stops the stream it concerns, and its output is still committed with every bin
+//! finished before the error, marked incomplete with the error
+//! ([`crate::output::Completion`]); the other streams of a batch go on.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,7 +29,7 @@ use crate::engine::{Engine, EngineError};
 use crate::eval::inputs::{scan_depth_topic, DepthTopicReader, StampIndex};
 use crate::eval::EvalError;
 use crate::events::{EventBatch, EventsError, ReaderOptions, Recording};
-use crate::output::{self, AnyDepthWriter, DepthWriter, OutputConfig, OutputError, Summary};
+use crate::output::{self, AnyDepthWriter, Completion, DepthWriter, OutputConfig, OutputError};
 use crate::tensors::{Crop, Representation, TensorBuilder, TensorOptions, TensorsError};
 
 /// Everything that can stop a job.
@@ -40,8 +45,9 @@ pub enum PipelineError {
     Engine(#[from] EngineError),
     #[error(transparent)]
     Output(#[from] OutputError),
+    // Not a `source`: the message already holds it, and error chains would print it twice.
     #[error("ground truth: {0}")]
-    Eval(#[from] EvalError),
+    Eval(EvalError),
     #[error("{file}: topic {topic} has no event messages to take the sensor size from")]
     NoSensorSize { file: PathBuf, topic: String },
     #[error("representation `{representation}` has {channels} channels but the network takes {in_chans} (its in_chans); choose a representation with {in_chans} channels or other weights")]
@@ -69,6 +75,24 @@ pub enum PipelineError {
     },
     #[error("{0}")]
     Batch(String),
+    /// The job failed midway; the bins it finished were committed, marked incomplete.
+    #[error("{}", incomplete_message(.0))]
+    Incomplete(Box<InferSummary>),
+}
+
+impl From<EvalError> for PipelineError {
+    fn from(e: EvalError) -> Self {
+        PipelineError::Eval(e)
+    }
+}
+
+fn incomplete_message(summary: &InferSummary) -> String {
+    format!(
+        "{} (the first {} bins are kept in {}, marked incomplete)",
+        summary.error.as_deref().unwrap_or("the job did not finish"),
+        summary.bins,
+        summary.output.display()
+    )
 }
 
 /// A point in the recording, relative to its first event.
@@ -180,6 +204,12 @@ pub struct InferSummary {
     /// Wall time of the whole job, including reading and writing (s).
     pub wall_s: f64,
     pub interrupted: bool,
+    /// Whether the output holds the whole job: `false` after an error midway (reading,
+    /// decoding, the network, writing), when the output keeps the bins finished before it and
+    /// says it is incomplete (see [`crate::output::Completion`]).
+    pub complete: bool,
+    /// The error that stopped the job, when it did not complete.
+    pub error: Option<String>,
     pub warnings: Vec<String>,
     /// The window asked for, µs from the first event (`None`: from the first / to the last).
     pub start_us: Option<i64>,
@@ -216,6 +246,8 @@ pub struct BatchSummary {
     pub bins_per_s: f64,
     pub wall_s: f64,
     pub interrupted: bool,
+    /// Whether every stream completed (see [`InferSummary::complete`]).
+    pub complete: bool,
 }
 
 /// One stream of a batched job: a recording, or a time window of one, and its output.
@@ -507,6 +539,8 @@ struct Stream {
     dropped_out: u64,
     dropped_other: u64,
     done: bool,
+    /// The error that stopped this stream midway; the others of a batch go on.
+    failure: Option<String>,
 }
 
 impl Stream {
@@ -598,7 +632,14 @@ impl Stream {
             dropped_out: 0,
             dropped_other: 0,
             done: false,
+            failure: None,
         })
+    }
+
+    /// Stops the stream after an error; what it wrote so far is kept, marked incomplete.
+    fn fail(&mut self, error: &dyn std::fmt::Display) {
+        self.done = true;
+        self.failure.get_or_insert_with(|| error.to_string());
     }
 
     /// Writes one bin's depth (normalised log depth `[H, W]`) and counts it.
@@ -639,10 +680,25 @@ impl Stream {
         Ok(())
     }
 
-    fn finish(mut self, interrupted: bool, wall_s: f64) -> Result<InferSummary, PipelineError> {
-        let written: Summary = match self.writer.take() {
-            Some(w) => w.finish()?,
-            None => return Err(PipelineError::Batch("stream without a writer".into())),
+    /// Commits the output (complete, or marked incomplete after a failure) and sums up. An
+    /// output that cannot be committed makes the stream fail; the summary says so.
+    fn finish(mut self, interrupted: bool, wall_s: f64) -> InferSummary {
+        let completion = match &self.failure {
+            None => Completion::Complete,
+            Some(error) => Completion::Incomplete {
+                error: error.clone(),
+            },
+        };
+        let output = match self.writer.take().map(|w| w.close(&completion)) {
+            Some(Ok(written)) => written.path,
+            Some(Err(e)) => {
+                self.failure = Some(match self.failure.take() {
+                    Some(first) => format!("{first}; then the output could not be kept: {e}"),
+                    None => e.to_string(),
+                });
+                self.spec.output.clone()
+            }
+            None => self.spec.output.clone(),
         };
         let mut sorted = self.latencies.clone();
         sorted.sort_by(f64::total_cmp);
@@ -659,10 +715,10 @@ impl Stream {
             .map(|w| w.to_string())
             .collect();
         let reader_dropped = events.reader.stats().dropped;
-        Ok(InferSummary {
+        InferSummary {
             input: self.spec.input.clone(),
             topic: self.topic,
-            output: written.path,
+            output,
             bins: self.state.bins,
             events: self.state.events,
             dropped_out_of_sensor: self.dropped_out + reader_dropped,
@@ -672,11 +728,13 @@ impl Stream {
             step_ms_p95: p95,
             wall_s,
             interrupted,
+            complete: self.failure.is_none(),
+            error: self.failure,
             warnings,
             start_us: self.spec.start.map(|o| o.us),
             end_us: self.spec.end.map(|o| o.us),
             ground_truth: self.ground_truth.as_ref().map(GroundTruth::summary),
-        })
+        }
     }
 }
 
@@ -698,7 +756,12 @@ pub fn run(
         progress,
         cancel,
     )?;
-    Ok(batch.streams.remove(0))
+    let summary = batch.streams.remove(0);
+    if summary.complete {
+        Ok(summary)
+    } else {
+        Err(PipelineError::Incomplete(Box::new(summary)))
+    }
 }
 
 /// Runs independent streams in lock-step as one batch (see the module notes): each gets the
@@ -706,7 +769,10 @@ pub fn run(
 /// (`config.start`, `config.end`, `config.output.path` and `config.ground_truth.file` are
 /// replaced by the stream's). Their tensors must have equal sizes ([`PipelineError::Shapes`]).
 /// `progress` sees the batch's sums after every step; `cancel` stops every stream after the
-/// current step and finishes every output. On an error no output is left.
+/// current step and finishes every output. An error before the first step (an unreadable
+/// input, an unusable option) leaves no output; an error midway stops the stream it concerns
+/// (all of them for a failed network step), whose output keeps the bins finished before it,
+/// marked incomplete ([`InferSummary::complete`]), while the other streams go on.
 pub fn run_batch(
     specs: &[StreamSpec],
     engine: &mut Engine,
@@ -777,10 +843,11 @@ pub fn run_batch(
             }
             match stream.binner.next() {
                 None => stream.done = true,
-                Some(bin) => {
-                    pulled.push((s, bin?));
+                Some(Ok(bin)) => {
+                    pulled.push((s, bin));
                     kept.push(pos);
                 }
+                Some(Err(e)) => stream.fail(&e),
             }
         }
         if kept.len() != active.len() {
@@ -792,10 +859,14 @@ pub fn run_batch(
             break;
         }
         let mut tensors = Vec::with_capacity(pulled.len());
+        let mut engine_failure: Option<PipelineError> = None;
         for (pos, (s, bin)) in pulled.iter().enumerate() {
             let stream = &mut streams[*s];
             if bin.reset && bin.index > 0 {
-                engine.reset_element(pos)?;
+                if let Err(e) = engine.reset_element(pos) {
+                    engine_failure = Some(e.into());
+                    break;
+                }
                 stream.builder.reset();
                 stream.resets += 1;
             }
@@ -803,17 +874,25 @@ pub fn run_batch(
             stream.dropped_other += bin.dropped_backwards
                 + bin.dropped_before_start
                 + bin.dropped_after_end
-                + bin.unbinned_after_last_stamp;
+                + bin.unbinned_after_last_stamp
+                + bin.dropped_over_capacity;
             tensors.push(stream.builder.build(bin));
         }
-        let views: Vec<_> = tensors.iter().map(|t| t.view()).collect();
-        let input = ndarray::stack(Axis(0), &views)
-            .map_err(|e| PipelineError::Batch(format!("cannot stack the batch: {e}")))?;
-        drop(views);
+        let step = match engine_failure {
+            Some(e) => Err(e),
+            None => step_batch(engine, &tensors),
+        };
         drop(tensors);
-        let begin = Instant::now();
-        let depth = engine.step_array(input.view())?;
-        let step_ms = begin.elapsed().as_secs_f64() * 1e3;
+        let (depth, step_ms) = match step {
+            Ok(done) => done,
+            Err(e) => {
+                // The network's state is lost for every stream of the batch: all stop here.
+                for &s in &active {
+                    streams[s].fail(&e);
+                }
+                break;
+            }
+        };
         steps += 1;
         step_ms_total += step_ms;
         for (pos, (s, bin)) in pulled.iter().enumerate() {
@@ -822,7 +901,10 @@ pub fn run_batch(
                 .index_axis_move(Axis(0), 0)
                 .to_owned();
             debug_assert_eq!(normalized.dim(), (shape[1], shape[2]));
-            streams[*s].write(bin, normalized, step_ms, config)?;
+            let stream = &mut streams[*s];
+            if let Err(e) = stream.write(bin, normalized, step_ms, config) {
+                stream.fail(&e);
+            }
         }
         let mut sum = Progress {
             span_us: Some(0),
@@ -840,10 +922,11 @@ pub fn run_batch(
     }
     let wall_s = started.elapsed().as_secs_f64();
     let batch = streams.len();
-    let summaries = streams
+    let summaries: Vec<InferSummary> = streams
         .into_iter()
         .map(|s| s.finish(interrupted, wall_s))
-        .collect::<Result<Vec<_>, _>>()?;
+        .collect();
+    let complete = summaries.iter().all(|s| s.complete);
     let bins: u64 = summaries.iter().map(|s| s.bins).sum();
     let wall_s = started.elapsed().as_secs_f64();
     Ok(BatchSummary {
@@ -856,7 +939,21 @@ pub fn run_batch(
         bins_per_s: bins as f64 / wall_s.max(1e-12),
         wall_s,
         interrupted,
+        complete,
     })
+}
+
+/// One network step over the batch's tensors: the depth and the step's time (ms).
+fn step_batch(
+    engine: &mut Engine,
+    tensors: &[Array3<f32>],
+) -> Result<(ndarray::Array4<f32>, f64), PipelineError> {
+    let views: Vec<_> = tensors.iter().map(|t| t.view()).collect();
+    let input = ndarray::stack(Axis(0), &views)
+        .map_err(|e| PipelineError::Batch(format!("cannot stack the batch: {e}")))?;
+    let begin = Instant::now();
+    let depth = engine.step_array(input.view())?;
+    Ok((depth, begin.elapsed().as_secs_f64() * 1e3))
 }
 
 #[cfg(test)]

@@ -29,6 +29,7 @@ from ._errors import (
     EvalError,
     EventsError,
     FormatError,
+    IncompleteError,
     InternalError,
     OutputError,
     TensorsError,
@@ -65,5 +66,6 @@ __all__ = [
     "OutputError",
     "FormatError",
     "EvalError",
+    "IncompleteError",
     "InternalError",
 ]

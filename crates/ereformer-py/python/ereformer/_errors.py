@@ -7,7 +7,8 @@ builtin :class:`FileNotFoundError`, :class:`PermissionError` (or another :class:
 
 from __future__ import annotations
 
-from typing import Optional
+import json
+from typing import Any, Dict, Optional
 
 __all__ = [
     "EreformerError",
@@ -20,6 +21,7 @@ __all__ = [
     "OutputError",
     "FormatError",
     "EvalError",
+    "IncompleteError",
     "InternalError",
 ]
 
@@ -71,5 +73,30 @@ class EvalError(EreformerError):
     """Predictions and targets that cannot be evaluated together."""
 
 
+class IncompleteError(EreformerError):
+    """A job that failed midway (a damaged chunk, a corrupt message, a failed write).
+
+    Nothing it finished is lost: the output was committed with every bin done before the error
+    and says it is incomplete (``complete`` = ``false`` and ``error`` in the MCAP file's
+    ``ereformer_depth`` metadata; an ``INCOMPLETE`` file holding the error in a folder).
+    ``summary`` is the job's summary, as :func:`ereformer.infer` returns it, with ``complete``
+    false and ``error`` set. The Model that ran the job is left reset, ready for the next one.
+    """
+
+    summary_json: Optional[str] = None
+
+    @property
+    def summary(self) -> Optional[Dict[str, Any]]:
+        """The job's summary (``bins``, ``output``, ``error``, ...)."""
+        if self.summary_json is None:
+            return None
+        summary: Dict[str, Any] = json.loads(self.summary_json)
+        return summary
+
+
 class InternalError(EreformerError):
-    """A bug in ereformer (a Rust panic, caught before it reached Python)."""
+    """A bug in ereformer (a Rust panic, caught before it reached Python).
+
+    The object whose call failed (a Model, a Stream, an event reader) takes no more calls
+    afterwards, each raising this error again: its state is unknown. Make a new one.
+    """

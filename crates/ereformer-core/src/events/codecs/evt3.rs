@@ -5,6 +5,15 @@ use super::{PacketContext, PayloadDecoder};
 use crate::events::error::DecodeError;
 use crate::events::event::{EventSink, Trigger};
 
+/// Backward TIME_HIGH steps up to this many ticks (of 4096 µs) are jitter, not wraps.
+const JITTER_TICKS: u64 = 10;
+
+/// The longest forward step between TIME_HIGH words that is believed (256 ticks, 1.05 s). The
+/// sensor writes a TIME_HIGH word every tick it has events for, and drivers pack them every few
+/// milliseconds, so a wrap shows as 4095 → 0 or a few ticks across; a step past this is counted
+/// in [`EventSink::time_jumps`] (and a backward one is not taken as a wrap).
+const MAX_TICK_GAP: u64 = 256;
+
 /// EVT3 state. Time base, wraps and addresses persist across the messages of a topic; the
 /// message's `time_base` and header stamp are not used (spec §3.1, §4).
 #[derive(Debug, Clone, Default)]
@@ -42,10 +51,22 @@ impl Evt3Decoder {
             0x8 => {
                 let th = (w & 0xFFF) as u64;
                 let last = (self.high >> 12) & 0xFFF;
-                // Small backward steps are jitter, not wraps.
-                if th < last && last - th > 10 {
-                    self.high = self.high.wrapping_add(1 << 24);
-                    self.wraps += 1;
+                if self.seen_time_high {
+                    // Ticks forward from `last` to `th` on the 12-bit wheel.
+                    let ahead = th.wrapping_sub(last) & 0xFFF;
+                    if th < last && last - th > JITTER_TICKS {
+                        if ahead <= MAX_TICK_GAP {
+                            self.high = self.high.wrapping_add(1 << 24);
+                            self.wraps += 1;
+                        } else {
+                            // Far backwards is no wrap: a lone corrupt word counted as one would
+                            // move every later event 16.8 s on. Time steps back, and the
+                            // binner drops the events it stamps, so the damage stays local.
+                            sink.time_jumps += 1;
+                        }
+                    } else if th > last && ahead > MAX_TICK_GAP {
+                        sink.time_jumps += 1;
+                    }
                 }
                 self.high = (self.high & !0xFF_FFFF) | (th << 12);
                 self.seen_time_high = true;
@@ -199,6 +220,23 @@ mod tests {
         );
         assert_eq!(d.wraps(), 1);
         assert_eq!(s.events[0].t, (1 << 24) | 1);
+    }
+
+    #[test]
+    fn a_lone_corrupt_time_high_is_counted_not_taken_as_a_wrap() {
+        // 0x500 ticks, then one corrupt TIME_HIGH far back, then the stream goes on at 0x500.
+        let (s, d) = decode(
+            &[0x8500, 0x6000, 0x8100, 0x8500, 0x6001, 0x0001, 0x2001],
+            640,
+            480,
+        );
+        assert_eq!(d.wraps(), 0);
+        assert_eq!(s.time_jumps, 2, "the step back and the step forward again");
+        assert_eq!(s.events[0].t, (0x500 << 12) | 1);
+        // A real wrap a few ticks across the end of the wheel is still a wrap, and no jump.
+        let (s, d) = decode(&[0x8FFE, 0x6000, 0x8002, 0x6001, 0x2001], 640, 480);
+        assert_eq!((d.wraps(), s.time_jumps), (1, 0));
+        assert_eq!(s.events[0].t, (1 << 24) | (2 << 12) | 1);
     }
 
     #[test]

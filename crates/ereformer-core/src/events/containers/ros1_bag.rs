@@ -181,7 +181,10 @@ impl<'a> Fields<'a> {
     fn time_ns(&self, name: &'static str) -> Result<u64, String> {
         let v = self.u64(name)?;
         let (sec, nsec) = (v & 0xffff_ffff, v >> 32);
-        // Cannot overflow: (2^32 - 1) * 10^9 + 2^32 < 2^64.
+        if nsec >= 1_000_000_000 {
+            return Err(format!("field {name:?} holds {nsec} ns, not below 10^9"));
+        }
+        // Cannot overflow: (2^32 - 1) * 10^9 + 10^9 < 2^64.
         Ok(sec * 1_000_000_000 + nsec)
     }
 
@@ -1244,7 +1247,10 @@ pub fn decode_all(container: &mut dyn MessageContainer) -> Result<u64, EventsErr
             Entry::Occupied(o) => o.into_mut(),
             Entry::Vacant(v) => v.insert(TopicDecoder::new(&file, meta)?),
         };
-        decoder.decode(&msg)?;
+        decoder.decode(msg)?;
+        while let Some(part) = decoder.next_part() {
+            part?;
+        }
     }
     Ok(messages)
 }
@@ -1404,8 +1410,11 @@ pub(crate) mod tests {
                 decoder = Some(TopicDecoder::new(&file, meta)?);
             }
             if let Some(d) = decoder.as_mut() {
-                let b = d.decode(&msg)?;
-                stats.add(&b);
+                let mut part = Some(d.decode(msg));
+                while let Some(b) = part {
+                    stats.add(&b?);
+                    part = d.next_part();
+                }
                 stats.encoding = d.encoding().map(|e| e.name().to_string());
             }
         }
@@ -1429,7 +1438,10 @@ pub(crate) mod tests {
             let d = decoders
                 .entry(meta.topic.clone())
                 .or_insert_with(|| TopicDecoder::new(&file, meta).unwrap());
-            events += d.decode(&msg).unwrap().events.len() as u64;
+            events += d.decode(msg).unwrap().events.len() as u64;
+            while let Some(part) = d.next_part() {
+                events += part.unwrap().events.len() as u64;
+            }
         }
         events
     }

@@ -7,10 +7,7 @@ use crate::events::error::EventsError;
 use crate::events::event::EventBatch;
 use crate::events::mcap_reader::Warning;
 
-/// The most CD events one [`EventStream::next_batch`] returns: batches are cut at this size
-/// even inside one AEDAT4 packet or HDF5 chunk, so a file that packs millions of events into one
-/// unit still decodes in bounded memory.
-pub const MAX_BATCH_EVENTS: usize = 1 << 16;
+pub use crate::events::event::MAX_BATCH_EVENTS;
 
 /// What a file states about its event stream.
 #[derive(Debug, Clone, PartialEq, Eq)]

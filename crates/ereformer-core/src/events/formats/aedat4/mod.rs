@@ -790,6 +790,7 @@ impl<R: Read + Send> Aedat4Stream<R> {
             events,
             triggers,
             dropped,
+            time_jumps: 0,
         };
         self.batch_index += 1;
         b

@@ -1221,6 +1221,7 @@ impl DsecStream {
             events,
             triggers: Vec::new(),
             dropped,
+            time_jumps: 0,
         })
     }
 
@@ -1623,6 +1624,7 @@ impl MvsecStream {
             events,
             triggers: Vec::new(),
             dropped,
+            time_jumps: 0,
         })
     }
 }

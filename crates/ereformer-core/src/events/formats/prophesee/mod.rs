@@ -374,7 +374,7 @@ mod tests {
     }
 
     /// EVT 3.0 words for a time-sorted event list, written by hand from the documented layout:
-    /// TIME_HIGH (stepping at most 2048 × 4096 µs at a time, so long gaps and wraps decode) and
+    /// TIME_HIGH (stepping at most 256 × 4096 µs at a time, as a camera's clock does, so long gaps and wraps decode) and
     /// TIME_LOW when they change, ADDR_Y when y changes; a run of events with the same t, y, p
     /// and increasing x within 44 columns of its first becomes VECT_BASE_X + VECT_12 words (+ a
     /// final VECT_8), a lone event ADDR_X. Triggers (id < 16) become EXT_TRIGGER words.
@@ -387,13 +387,23 @@ mod tests {
             let h = t >> 12;
             match high {
                 Some(mut cur) if cur != h => {
-                    while h - cur > 2048 {
-                        cur += 2048;
+                    while h - cur > 256 {
+                        cur += 256;
                         put(0x8000 | (cur & 0xFFF) as u16);
                     }
                     put(0x8000 | (h & 0xFFF) as u16);
                 }
-                None => put(0x8000 | (h & 0xFFF) as u16),
+                // The stream's time starts at 0: a first word past 2^24 µs is reached through
+                // the time-high steps of the wraps before it, as a camera would have written them.
+                None => {
+                    let mut cur = 0;
+                    put(0x8000);
+                    while h - cur > 256 {
+                        cur += 256;
+                        put(0x8000 | (cur & 0xFFF) as u16);
+                    }
+                    put(0x8000 | (h & 0xFFF) as u16);
+                }
                 _ => {}
             }
             if high != Some(h) || low != Some(t & 0xFFF) {

@@ -319,6 +319,7 @@ impl<R: Read + Send> EventStream for PropheseeStream<R> {
             events: Vec::with_capacity(capacity),
             triggers: Vec::new(),
             dropped: 0,
+            time_jumps: 0,
         };
         loop {
             let avail = self.src.available().len();
@@ -379,6 +380,7 @@ impl<R: Read + Send> EventStream for PropheseeStream<R> {
             events: sink.events,
             triggers: sink.triggers,
             dropped: sink.dropped,
+            time_jumps: sink.time_jumps,
         };
         self.batch_index += 1;
         Ok(Some(batch))
