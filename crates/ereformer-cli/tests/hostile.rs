@@ -286,6 +286,41 @@ fn a_header_claiming_a_huge_sensor_is_a_clear_error() {
         );
         assert!(!out.exists(), "no output for a job that never started");
     }
+    // The same claim in the headers of a Prophesee RAW and a DAT file.
+    let raw = dir.path().join("huge.raw");
+    let mut bytes = b"% evt 3.0\n% format EVT3;height=100000;width=100000\n% end\n".to_vec();
+    bytes.extend(plain_words(100).iter().flat_map(|w| w.to_le_bytes()));
+    std::fs::write(&raw, bytes).unwrap();
+    let dat = dir.path().join("huge.dat");
+    let mut bytes =
+        b"% Data file containing CD events.\n% Version 2\n% Height 100000\n% Width 100000\n"
+            .to_vec();
+    bytes.extend([0u8, 8]); // event type CD, 8-byte records
+    for i in 0..100u32 {
+        bytes.extend((i * 1000).to_le_bytes());
+        bytes.extend(((1u32 << 28) | (i << 14) | i).to_le_bytes());
+    }
+    std::fs::write(&dat, bytes).unwrap();
+    for f in [&raw, &dat] {
+        let out = dir.path().join("depth-direct");
+        let mut a = os(&["infer"]);
+        a.extend([
+            f.clone().into(),
+            "-o".into(),
+            out.clone().into(),
+            "--weights".into(),
+        ]);
+        a.push(w.clone().into());
+        a.push("--quiet".into());
+        let o = run("infer huge sensor header", a);
+        assert_eq!(o.status.code(), Some(1), "{}", f.display());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("100000x100000") && err.contains("limit"),
+            "{err}"
+        );
+        assert!(!out.exists());
+    }
     let mut a = os(&["info", "--json"]);
     a.push(file.into());
     let o = run("info huge sensor", a);

@@ -472,7 +472,8 @@ impl<R: Read> EventReader<R> {
         self.stats.time_jumps += b.time_jumps;
         if self.first_stamp_minus_first_t.is_none() {
             if let Some(e) = b.events.first() {
-                self.first_stamp_minus_first_t = Some(b.header_stamp_ns.div_euclid(1000) - e.t);
+                self.first_stamp_minus_first_t =
+                    Some(b.header_stamp_ns.div_euclid(1000).saturating_sub(e.t));
             }
         }
     }

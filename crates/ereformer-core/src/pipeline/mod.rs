@@ -288,13 +288,14 @@ impl RosClock {
     fn observe(&mut self, batch: &EventBatch) {
         if self.sensor_time && self.offset_us.is_none() {
             if let Some(e) = batch.events.first() {
-                self.offset_us = Some(batch.header_stamp_ns.div_euclid(1000) - e.t);
+                self.offset_us = Some(batch.header_stamp_ns.div_euclid(1000).saturating_sub(e.t));
             }
         }
     }
 
     fn stamp_ns(&self, t_us: i64) -> u64 {
-        let ros_us = t_us + self.offset_us.unwrap_or(0);
+        // Saturating: a hostile header stamp far from the event times must not wrap the stamps.
+        let ros_us = t_us.saturating_add(self.offset_us.unwrap_or(0));
         (ros_us.max(0) as u64).saturating_mul(1000)
     }
 }
