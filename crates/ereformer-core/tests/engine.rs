@@ -227,7 +227,7 @@ fn tampered(edit: impl FnOnce(&mut Checkpoint)) -> WeightsError {
 fn missing_unexpected_and_misshaped_keys_are_named() {
     let key = "GRViT_1.proj.weight";
     let err = tampered(|c| {
-        c.tensors.remove(key);
+        c.remove(key);
     });
     assert!(
         matches!(&err, WeightsError::MissingKey { key: k, expected, .. } if k == key && expected == &vec![12, 12]),
@@ -235,9 +235,9 @@ fn missing_unexpected_and_misshaped_keys_are_named() {
     );
 
     let err = tampered(|c| {
-        let mut t = c.tensors[key].clone();
+        let mut t = c.read(key, &[12, 12]).unwrap();
         t.shape = vec![6, 24];
-        c.tensors.insert(key.into(), t);
+        c.insert(key, t);
     });
     let text = err.to_string();
     assert!(
@@ -246,8 +246,8 @@ fn missing_unexpected_and_misshaped_keys_are_named() {
     );
 
     let err = tampered(|c| {
-        let t = c.tensors[key].clone();
-        c.tensors.insert("GRViT_1.extra.weight".into(), t);
+        let t = c.read(key, &[12, 12]).unwrap();
+        c.insert("GRViT_1.extra.weight", t);
     });
     assert!(err.to_string().contains("GRViT_1.extra.weight"), "{err}");
 }
@@ -273,7 +273,7 @@ fn pth_config_is_read() {
     let checkpoint = Checkpoint::open(golden("tiny.pth.tar")).unwrap();
     let model = checkpoint.model_config.as_ref().expect("config['model']");
     assert_eq!(model["embed_dim"], 6);
-    assert_eq!(checkpoint.tensors.len(), 466);
+    assert_eq!(checkpoint.len(), 466);
 }
 
 #[test]
@@ -302,9 +302,13 @@ fn initialised_preset_round_trips_through_a_file() {
     let config = Preset::Tiny.config();
     let (model, checkpoint) = Ereformer::initialize(&config, 7, &device()).unwrap();
     let (_, again) = Ereformer::initialize(&config, 7, &device()).unwrap();
-    assert_eq!(checkpoint.tensors, again.tensors, "same seed, same weights");
     assert_eq!(
-        checkpoint.tensors.len(),
+        checkpoint.read_all().unwrap(),
+        again.read_all().unwrap(),
+        "same seed, same weights"
+    );
+    assert_eq!(
+        checkpoint.len(),
         466,
         "every key of the reference's state dict"
     );

@@ -225,7 +225,8 @@ fn microsoft_swin_layout_round_trip() {
     let dir = tempfile::tempdir().unwrap();
     let ms_path = dir.path().join("swin_tiny_ms.safetensors");
     // Microsoft nests its weights under `model`.
-    let ms: std::collections::BTreeMap<_, _> = to_microsoft(&golden.tensors)
+    let golden = golden.read_all().unwrap();
+    let ms: std::collections::BTreeMap<_, _> = to_microsoft(&golden)
         .unwrap()
         .into_iter()
         .map(|(k, v)| (format!("model.{k}"), v))
@@ -239,13 +240,14 @@ fn microsoft_swin_layout_round_trip() {
     let swin = Checkpoint::open(&ms_path).unwrap();
     let report = init_encoder(&mut fresh, &swin).unwrap();
     assert!(!report.loaded.is_empty());
-    for (key, t) in &golden.tensors {
+    let fresh_tensors = fresh.read_all().unwrap();
+    for (key, t) in &golden {
         let is_stage_norm = key.starts_with("SwinTransformer.norm");
         if key.starts_with("SwinTransformer.") && !is_stage_norm {
-            assert_eq!(&fresh.tensors[key], t, "{key}");
+            assert_eq!(&fresh_tensors[key], t, "{key}");
         } else if key.starts_with("GRViT_0.qkv_input") {
             // Nothing outside the encoder comes from the Swin checkpoint.
-            assert_ne!(&fresh.tensors[key], t, "{key}");
+            assert_ne!(&fresh_tensors[key], t, "{key}");
         }
     }
     // The initialised network still loads.

@@ -55,7 +55,7 @@ pub fn run(args: ConvertArgs) -> anyhow::Result<()> {
     eprintln!(
         "wrote {} ({} tensors, {:.2} M parameters, {config:?})",
         args.output.display(),
-        checkpoint.tensors.len(),
+        checkpoint.len(),
         checkpoint.parameter_count() as f64 / 1e6
     );
     Ok(())

@@ -20,8 +20,8 @@ use super::patch_merge::PatchMerging;
 use super::patch_split::PatchSplitting;
 use super::swin::SwinBlock;
 use crate::weights::{
-    param_id_for, Checkpoint, CheckpointFormat, Init, ParamEntry, ParamLayout, RawTensor, Result,
-    TensorValues, WeightLoader, WeightsError,
+    param_id_for, Checkpoint, Init, ParamEntry, ParamLayout, RawTensor, Result, TensorValues,
+    WeightLoader, WeightsError,
 };
 
 /// Side of the grids the GRViT position embeddings were learnt on, at scale 0 (224/4).
@@ -208,16 +208,15 @@ impl Ereformer {
             })?;
         let (model, tensors) =
             WeightLoader::initialize(seed, device, |vb| Self::from_loader(vb, config))?;
-        let model_config = config.to_reference_json();
-        let checkpoint = Checkpoint {
-            path: format!("<initialised, seed {seed}>").into(),
-            format: CheckpointFormat::Safetensors,
+        let checkpoint = Checkpoint::in_memory(
+            format!("<initialised, seed {seed}>"),
             tensors,
-            full_config: Some(
-                serde_json::json!({ "arch": "E2DepthTransformerRecurrent", "model": model_config, "init_seed": seed }),
-            ),
-            model_config: Some(model_config),
-        };
+            Some(serde_json::json!({
+                "arch": "E2DepthTransformerRecurrent",
+                "model": config.to_reference_json(),
+                "init_seed": seed,
+            })),
+        );
         Ok((model, checkpoint))
     }
 

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::trainer::Trainer;
 use super::TrainError;
-use crate::weights::{save_safetensors, Checkpoint, CheckpointFormat, StorageDtype};
+use crate::weights::{save_safetensors, Checkpoint, StorageDtype};
 
 /// What `<name>.train.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,18 +75,15 @@ impl Trainer {
         let state = self.state();
         let json = serde_json::to_vec_pretty(&state).map_err(|e| err(&state_path, e))?;
         crate::atomic::write_file(&state_path, &json, force).map_err(|e| err(&state_path, e))?;
-        let model_config = self.model_config.to_reference_json();
-        let checkpoint = Checkpoint {
-            path: weights.to_owned(),
-            format: CheckpointFormat::Safetensors,
-            tensors: self.model.export()?,
-            full_config: Some(serde_json::json!({
+        let checkpoint = Checkpoint::in_memory(
+            weights,
+            self.model.export()?,
+            Some(serde_json::json!({
                 "arch": "E2DepthTransformerRecurrent",
-                "model": model_config,
+                "model": self.model_config.to_reference_json(),
                 "trainer": { "step": state.step, "epoch": state.epoch, "seed": state.seed },
             })),
-            model_config: Some(model_config),
-        };
+        );
         save_safetensors(&checkpoint, None, weights, StorageDtype::F32, force)?;
         Ok(())
     }

@@ -36,8 +36,12 @@ pub fn save_safetensors(
             "the file exists (pass --force to overwrite)".into(),
         ));
     }
+    // Every tensor is needed here; `read_all` refuses a file beyond the cap before reading.
+    let tensors = checkpoint.read_all()?;
     let mut buffers: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (key, tensor) in &checkpoint.tensors {
+    // Each tensor's values are dropped once its bytes are made, so the two are not both held
+    // for the whole file.
+    for (key, tensor) in tensors {
         let (dt, bytes) = match (&tensor.values, dtype) {
             (TensorValues::F32(v), StorageDtype::F32) => {
                 (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect())
@@ -52,12 +56,7 @@ pub fn save_safetensors(
                 (Dtype::I64, v.iter().flat_map(|x| x.to_le_bytes()).collect())
             }
         };
-        buffers.push((
-            format!("{REFERENCE_PREFIX}{key}"),
-            dt,
-            tensor.shape.clone(),
-            bytes,
-        ));
+        buffers.push((format!("{REFERENCE_PREFIX}{key}"), dt, tensor.shape, bytes));
     }
     let views = buffers
         .iter()

@@ -9,7 +9,7 @@ use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::init::{Init, Initializer};
-use super::{Checkpoint, RawTensor, Result, TensorValues, WeightsError};
+use super::{Checkpoint, RawTensor, Result, TensorKind, TensorValues, WeightsError};
 
 /// Where a loader's tensors come from.
 #[derive(Clone, Copy)]
@@ -138,11 +138,11 @@ impl<'a> WeightLoader<'a> {
         );
         let built = build(&loader)?;
         let used = used.into_inner();
+        // Judged by the shapes and kinds the file declares: an unused tensor is never read.
         let unexpected: Vec<String> = checkpoint
-            .tensors
-            .iter()
-            .filter(|(k, t)| !used.contains(*k) && matches!(t.values, TensorValues::F32(_)))
-            .map(|(k, t)| format!("{k} {:?}", t.shape))
+            .keys()
+            .filter(|k| !used.contains(*k) && checkpoint.kind(k) == Some(TensorKind::Float))
+            .map(|k| format!("{k} {:?}", checkpoint.shape(k).unwrap_or_default()))
             .collect();
         if !unexpected.is_empty() {
             return Err(WeightsError::UnexpectedKeys {
@@ -193,33 +193,18 @@ impl<'a> WeightLoader<'a> {
                 return Ok(initializer.borrow_mut().draw(key, shape, init));
             }
         };
-        let path = || checkpoint.path.clone();
-        let raw = checkpoint
-            .tensors
-            .get(&key)
-            .ok_or_else(|| WeightsError::MissingKey {
-                path: path(),
-                key: key.clone(),
-                expected: shape.to_vec(),
-            })?;
-        if raw.shape != shape {
-            return Err(WeightsError::ShapeMismatch {
-                path: path(),
-                key,
-                expected: shape.to_vec(),
-                found: raw.shape.clone(),
-            });
-        }
-        let TensorValues::F32(values) = &raw.values else {
+        // Shape first, values after: a tensor is read only at the shape the model expects.
+        let raw = checkpoint.read(&key, shape)?;
+        let TensorValues::F32(values) = raw.values else {
             return Err(WeightsError::BadValue {
-                path: path(),
+                path: checkpoint.path.clone(),
                 key,
                 expected: "floating-point values".into(),
                 found: "integers".into(),
             });
         };
         self.used.borrow_mut().insert(key);
-        Ok(values.clone())
+        Ok(values)
     }
 
     /// A parameter tensor of rank `D`.
@@ -321,18 +306,11 @@ impl<'a> WeightLoader<'a> {
             key.clone(),
             ParamLayout::Index(shape.to_vec(), expected.to_vec()),
         );
-        let Some(raw) = checkpoint.tensors.get(&key) else {
+        if !checkpoint.contains(&key) {
             return Ok(());
-        };
-        let path = || checkpoint.path.clone();
-        if raw.shape != shape {
-            return Err(WeightsError::ShapeMismatch {
-                path: path(),
-                key,
-                expected: shape.to_vec(),
-                found: raw.shape.clone(),
-            });
         }
+        let raw = checkpoint.read(&key, shape)?;
+        let path = || checkpoint.path.clone();
         let ok = match &raw.values {
             TensorValues::I64(v) => v.as_slice() == expected,
             TensorValues::F32(v) => v.iter().zip(expected).all(|(a, b)| *a as i64 == *b),

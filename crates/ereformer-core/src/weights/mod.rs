@@ -4,9 +4,11 @@
 //! hyper-parameters found beside them. It reads the reference trainer's `*.pth.tar` files
 //! (torch zip pickle, `state_dict` nested in the dict, keys prefixed `transformerrecurrent.`)
 //! through `burn-store`'s PyTorch reader, and safetensors files with the same keys through the
-//! `safetensors` crate. [`WeightLoader`] hands tensors out by key, checks every shape and
-//! reports what was missing or left over, so a wrong file is an error naming the key and both
-//! shapes instead of a panic deep in a matmul.
+//! `safetensors` crate. Opening one reads names and shapes; a tensor's values are read only
+//! when a caller asks for that key with the shape it expects, within
+//! [`MAX_MATERIALISED_BYTES`] in all. [`WeightLoader`] hands tensors out by key, checks every
+//! shape and reports what was missing or left over, so a wrong file is an error naming the key
+//! and both shapes instead of a panic deep in a matmul.
 
 mod checkpoint;
 mod convert;
@@ -14,7 +16,10 @@ mod init;
 mod loader;
 pub mod swin;
 
-pub use checkpoint::{Checkpoint, CheckpointFormat, RawTensor, TensorValues, REFERENCE_PREFIX};
+pub use checkpoint::{
+    Checkpoint, CheckpointFormat, RawTensor, TensorKind, TensorValues, MAX_MATERIALISED_BYTES,
+    REFERENCE_PREFIX,
+};
 pub use convert::{save_safetensors, StorageDtype};
 pub use init::Init;
 pub use loader::{param_id_for, ParamEntry, ParamLayout, WeightLoader};
@@ -66,6 +71,21 @@ pub enum WeightsError {
         path: PathBuf,
         count: usize,
         keys: Vec<String>,
+    },
+    /// Reading `key` would take what one checkpoint hands out past
+    /// [`MAX_MATERIALISED_BYTES`]: a file claiming more than any network this engine runs.
+    #[error(
+        "{path}: tensor `{key}` of shape {shape:?} needs {bytes} bytes, which with the {so_far} \
+         bytes already read from this checkpoint goes beyond the cap of {cap} bytes \
+         (MAX_MATERIALISED_BYTES)"
+    )]
+    OverCap {
+        path: PathBuf,
+        key: String,
+        shape: Vec<usize>,
+        bytes: u64,
+        so_far: u64,
+        cap: u64,
     },
     #[error("{path}: invalid model configuration: {reason}")]
     Config { path: PathBuf, reason: String },

@@ -125,7 +125,7 @@ pub fn to_microsoft(tensors: &BTreeMap<String, RawTensor>) -> Result<BTreeMap<St
 /// the key (the reference would resize a differently sized bias table; this does not).
 pub fn init_encoder(target: &mut Checkpoint, swin: &Checkpoint) -> Result<EncoderInit> {
     let mut report = EncoderInit::default();
-    for (raw_key, t) in &swin.tensors {
+    for raw_key in swin.keys() {
         let key = raw_key
             .strip_prefix("model.")
             .or_else(|| raw_key.strip_prefix("state_dict."))
@@ -134,27 +134,22 @@ pub fn init_encoder(target: &mut Checkpoint, swin: &Checkpoint) -> Result<Encode
         let Some(reference) = reference_key(key) else {
             continue;
         };
-        let Some(existing) = target.tensors.get(&reference) else {
-            report.unused.push(raw_key.clone());
+        let Some(expected) = target.shape(&reference).map(<[usize]>::to_vec) else {
+            report.unused.push(raw_key.to_owned());
             continue;
         };
-        if existing.shape != t.shape {
-            return Err(WeightsError::ShapeMismatch {
-                path: swin.path.clone(),
-                key: raw_key.clone(),
-                expected: existing.shape.clone(),
-                found: t.shape.clone(),
-            });
-        }
+        // The target's shape is checked before the Swin tensor is read (a shape error names
+        // the Swin file and key).
+        let t = swin.read(raw_key, &expected)?;
         let value = if is_merge_tensor(&reference) {
-            permute_merge(t, true).map_err(|reason| WeightsError::Malformed {
+            permute_merge(&t, true).map_err(|reason| WeightsError::Malformed {
                 path: swin.path.clone(),
                 reason: format!("tensor `{raw_key}`: {reason}"),
             })?
         } else {
-            t.clone()
+            t
         };
-        target.tensors.insert(reference.clone(), value);
+        target.insert(reference.clone(), value);
         report.loaded.push(reference);
     }
     if report.loaded.is_empty() {
