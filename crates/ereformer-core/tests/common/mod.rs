@@ -1,9 +1,17 @@
 //! Test helpers shared by the integration tests: where `shared/` (specs, fixtures, golden data)
-//! lies relative to the repository, and [`synthetic`] recordings with a ground-truth depth
-//! topic beside the events.
+//! lies relative to the repository, [`synthetic`] recordings with a ground-truth depth topic
+//! beside the events, and [`address_limit`] for running a hostile-input test in a child
+//! process under `RLIMIT_AS`.
 #![allow(dead_code)]
 
+#[cfg(unix)]
+pub mod address_limit;
 pub mod synthetic;
+
+// Not every test file that includes `common` runs children.
+#[cfg(unix)]
+#[allow(unused_imports)]
+pub use address_limit::{run_under_address_limit, LimitedRun, FOUR_GIB};
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
