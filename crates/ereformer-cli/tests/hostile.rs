@@ -1,3 +1,4 @@
+#![cfg(unix)]
 //! Hostile and damaged input through every command that takes a recording, each run under a
 //! 4 GiB address-space limit (`RLIMIT_AS`): every one ends in a clear error (exit 1) or a
 //! bounded run, never a panic or an abort; and an error midway keeps the bins finished before
@@ -13,32 +14,12 @@ use std::process::{Command, Output};
 
 use common::shared_dir;
 
-/// The address-space limit every command here runs under.
-const ADDRESS_LIMIT_BYTES: u64 = 4 << 30;
-
-/// `ereformer ARGS` under [`ADDRESS_LIMIT_BYTES`]. Panics are made loud (`RUST_BACKTRACE`) so
-/// [`assert_clean`] can tell them from errors.
+/// `ereformer ARGS` under a 4 GiB address-space limit. Panics are made loud
+/// (`RUST_BACKTRACE`) so [`assert_clean`] can tell them from errors.
 fn ereformer_limited(args: &[&std::ffi::OsStr]) -> Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_ereformer"));
     cmd.args(args).env("RUST_BACKTRACE", "1");
-    #[cfg(unix)]
-    {
-        use std::os::unix::process::CommandExt;
-        // SAFETY: `pre_exec` runs in the forked child before exec; setrlimit is
-        // async-signal-safe and touches no memory of the parent.
-        unsafe {
-            cmd.pre_exec(|| {
-                let limit = libc::rlimit {
-                    rlim_cur: ADDRESS_LIMIT_BYTES as libc::rlim_t,
-                    rlim_max: ADDRESS_LIMIT_BYTES as libc::rlim_t,
-                };
-                if libc::setrlimit(libc::RLIMIT_AS, &limit) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
-    }
+    common::limit_address_space(&mut cmd, common::FOUR_GIB);
     cmd.output().expect("run ereformer")
 }
 

@@ -3,18 +3,13 @@
 //! reference `evaluation.py` (`shared/golden/README-events.md`). Tolerance: 1e-6 relative,
 //! absolute floor 1e-7 for the `*_median_diff` keys.
 
-use std::path::{Path, PathBuf};
+mod common;
 
 use ereformer_core::eval::inputs::{evaluate_npy_folders, read_npy_map};
 use ereformer_core::eval::{EvalConfig, EvalError, Evaluator, Metrics, Units};
 use ndarray::{Array3, Axis};
 use ndarray_npy::WriteNpyExt;
 use safetensors::SafeTensors;
-
-// Shared with the other golden tests once `tests/common` lands.
-fn shared_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared")
-}
 
 struct Golden {
     pred: Array3<f32>,
@@ -23,7 +18,7 @@ struct Golden {
 }
 
 fn golden() -> Golden {
-    let path = shared_dir().join("golden/tiny_events.safetensors");
+    let path = common::golden("tiny_events.safetensors");
     let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();

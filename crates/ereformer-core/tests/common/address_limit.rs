@@ -51,6 +51,19 @@ pub fn run_under_address_limit(test: &str, limit: u64) -> LimitedRun {
         "--test-threads=1",
         "--nocapture",
     ]);
+    limit_address_space(&mut command, limit);
+    let output = command.output().expect("the child test process starts");
+    LimitedRun {
+        test: test.to_owned(),
+        status: output.status,
+        stdout: String::from_utf8_lossy(&output.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&output.stderr).into_owned(),
+    }
+}
+
+/// Makes the child `command` starts run with its address space limited to `limit` bytes (for
+/// running the `ereformer` binary on hostile files).
+pub fn limit_address_space(command: &mut Command, limit: u64) -> &mut Command {
     // SAFETY: the closure runs in the forked child before exec and calls only `setrlimit`,
     // which is async-signal-safe; it touches no memory shared with the parent.
     unsafe {
@@ -63,13 +76,6 @@ pub fn run_under_address_limit(test: &str, limit: u64) -> LimitedRun {
                 return Err(std::io::Error::last_os_error());
             }
             Ok(())
-        });
-    }
-    let output = command.output().expect("the child test process starts");
-    LimitedRun {
-        test: test.to_owned(),
-        status: output.status,
-        stdout: String::from_utf8_lossy(&output.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&output.stderr).into_owned(),
+        })
     }
 }

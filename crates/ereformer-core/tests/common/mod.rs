@@ -11,7 +11,7 @@ pub mod synthetic;
 // Not every test file that includes `common` runs children.
 #[cfg(unix)]
 #[allow(unused_imports)]
-pub use address_limit::{run_under_address_limit, LimitedRun, FOUR_GIB};
+pub use address_limit::{limit_address_space, run_under_address_limit, LimitedRun, FOUR_GIB};
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
