@@ -21,6 +21,11 @@ fi
 py="$venv/bin/python"
 export PATH="$venv/bin:$PATH"  # the build backend runs the venv's `maturin`
 "$py" -m pip install -q "maturin>=1.7,<2" "numpy>=1.21" pytest mypy mcap mcap-ros2-support
+# Ray for `ereformer.distributed` (the `ray` extra); its tests fail here instead of skipping.
+ta=$(date +%s)
+"$py" -m pip install -q "ray>=2.9"
+echo "ci.sh: ray installed in $(( $(date +%s) - ta )) s"
+export EREFORMER_REQUIRE_RAY=1
 
 t1=$(date +%s)
 # No build isolation: the build uses the venv's maturin instead of fetching one per build.

@@ -14,12 +14,13 @@ A thin Python layer over the Rust engine ``ereformer-core``::
         ...
 
 See :class:`Model`, :class:`Stream`, :func:`read_events`, :func:`info`,
-:mod:`ereformer.representations`, :func:`evaluate` and :func:`infer`.
+:mod:`ereformer.representations`, :func:`evaluate`, :func:`infer` and, on a Ray cluster,
+:func:`ereformer.distributed.infer_many`.
 """
 
 from __future__ import annotations
 
-from . import representations
+from . import distributed, representations
 from ._ereformer import __version__
 from ._errors import (
     BinningError,
@@ -53,6 +54,7 @@ __all__ = [
     "info",
     "as_event_arrays",
     "representations",
+    "distributed",
     "evaluate",
     "infer",
     "to_metres",
