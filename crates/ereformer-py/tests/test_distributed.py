@@ -151,6 +151,42 @@ def test_incomplete_and_foreign_outputs(cluster, tmp_path, tiny_model_path):
     assert foreign[0]["status"] == "failed" and "is not a mcap output" in foreign[0]["error"]
 
 
+def damaged_davis(folder: Path) -> Path:
+    """The DAVIS346 demo with 64 bytes flipped inside a chunk two thirds in: readable up to
+    there, then an error midway."""
+    reader_mod = pytest.importorskip("mcap.reader")
+    with open(DAVIS, "rb") as f:
+        chunks = reader_mod.make_reader(f).get_summary().chunk_indexes
+    data = bytearray(DAVIS.read_bytes())
+    chunk = chunks[len(chunks) * 2 // 3]
+    middle = chunk.chunk_start_offset + 9 + chunk.chunk_length // 2
+    data[middle : middle + 64] = bytes(b ^ 0xA5 for b in data[middle : middle + 64])
+    path = folder / "davis346_damaged.mcap"
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_a_job_failing_midway_keeps_its_bins_marked_incomplete_and_is_redone(cluster, tmp_path, tiny_model_path):
+    damaged = damaged_davis(tmp_path)
+    out = tmp_path / "out"
+    options = dict(resize=(48, 64))
+    first = infer_many([damaged, DAVIS], out, weights=tiny_model_path, **options)
+    assert [r["status"] for r in first] == ["failed", "done"]
+    bad = first[0]
+    assert bad["error"].startswith("IncompleteError") and bad["bins"] > 0, bad
+    with pytest.raises(ereformer.IncompleteError) as lone:
+        ereformer.infer(damaged, tmp_path / "lone.mcap", weights=tiny_model_path, **options)
+    assert bad["bins"] == lone.value.summary["bins"]
+    got, meta = read_mcap(Path(bad["output"]))
+    assert got == read_mcap(tmp_path / "lone.mcap")[0] and len(got) == bad["bins"]
+    assert meta["complete"] == "false" and meta["error"]
+    assert output_state(bad["output"]) == "incomplete"
+    # A rerun redoes the incomplete output (failing the same way) and skips the whole one.
+    again = infer_many([damaged, DAVIS], out, weights=tiny_model_path, **options)
+    assert [r["status"] for r in again] == ["failed", "skipped"]
+    assert again[0]["bins"] == bad["bins"] and again[0]["error"] == bad["error"]
+
+
 def test_argument_errors(tmp_path, tiny_model_path):
     with pytest.raises(TypeError, match="progres"):
         infer_many([DAVIS], tmp_path, weights=tiny_model_path, progres=True)

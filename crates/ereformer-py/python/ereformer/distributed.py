@@ -61,8 +61,8 @@ def infer_many(
     ``address`` is given to ``ray.init`` (``None`` starts or joins a local cluster, as
     ``ray.init()`` does); if Ray is already initialised in this process, that cluster is used
     and left connected, else the driver disconnects at the end (a local cluster it started
-    stops). ``weights``, the recordings and
-    ``output_dir`` must be paths that every node sees (made absolute here).
+    stops). ``weights``, the recordings and ``output_dir`` must be paths that every node sees
+    (made absolute here).
 
     Each task gets ``num_cpus`` CPUs from Ray and sizes the native thread pool to them
     (``EREFORMER_THREADS``). A task whose worker dies is run again up to ``max_retries``
@@ -79,7 +79,8 @@ def infer_many(
     (the task's wall time), ``window`` (its index, ``None`` without windows), ``start_us``
     and ``end_us`` (offsets from the first event, ``None`` when not set). A recording that
     cannot be read fails alone; with windows, one that cannot be split gives one failed dict
-    with ``output`` and ``window`` ``None``.
+    with ``output`` and ``window`` ``None``. A skipped output's ``bins`` are read from it and
+    its ``events`` are ``None``.
     """
     unknown = sorted(set(infer_options) - _INFER_OPTIONS)
     if unknown:
@@ -93,7 +94,8 @@ def infer_many(
     if max_retries < 0:
         raise ValueError("max_retries must be non-negative")
     options = dict(infer_options)
-    options.setdefault("format", "mcap")
+    if options.get("format") is None:
+        options["format"] = "mcap"
     if not isinstance(options["format"], str):
         raise TypeError(f"format must be a string, got {options['format']!r}")
     options["format"] = options["format"].lower()
@@ -109,7 +111,6 @@ def infer_many(
         if stem in seen:
             raise ValueError(f"{seen[stem]} and {path} would both write {stem!r} in {out_dir}")
         seen[stem] = path
-    os.makedirs(out_dir, exist_ok=True)
 
     try:
         ray: Any = importlib.import_module("ray")
@@ -117,6 +118,7 @@ def infer_many(
         raise ImportError(
             'ereformer.distributed.infer_many needs Ray: pip install "ereformer[ray]"'
         ) from e
+    os.makedirs(out_dir, exist_ok=True)
     started = not ray.is_initialized()
     if started:
         ray.init(address=address)
@@ -193,7 +195,10 @@ def infer_many(
         except BaseException:
             # Ctrl-C or a lost driver connection: stop what is still queued or running.
             for ref in pending:
-                ray.cancel(ref, force=True)
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:  # already finished, or the cluster is gone
+                    pass
             raise
         finally:
             if bar is not None:
@@ -358,7 +363,7 @@ def _plan_task(recording: str, n: int, options: Dict[str, Any]) -> Union[str, Li
             **{k: options.get(k) for k in ("topic", "start_us", "end_us", "bin_us", "bin_ms", "bin_events")},
             lenient=bool(options.get("lenient", False)),
         )
-    except Exception as e:  # noqa: BLE001 - any failure is this recording's alone
+    except Exception as e:  # any failure is this recording's alone
         return _message(e)
 
 
@@ -424,7 +429,7 @@ def _run_task(job: Dict[str, Any]) -> Dict[str, Any]:
         model = _model(job["weights"], device, config)
         summary = infer(job["recording"], output, model, force=state != "missing", **options)
         result.update(status="done", bins=summary.get("bins"), events=summary.get("events"))
-    except Exception as e:  # noqa: BLE001 - a failure is this output's alone
+    except Exception as e:  # a failure is this output's alone
         result["error"] = _message(e)
         # An IncompleteError's output holds the bins done before the error.
         partial = getattr(e, "summary", None)
