@@ -421,7 +421,7 @@ impl TopicWalk {
             let Some(decoder) = acc.decoder.as_mut() else {
                 continue;
             };
-            let mut part = Some(decoder.decode(msg));
+            let mut part = Some(decoder.decode(&msg));
             while let Some(batch) = part {
                 match batch {
                     Ok(b) => acc.counts.add(&b),

@@ -343,7 +343,7 @@ impl<R: Read> EventReader<R> {
                 continue;
             }
             let mut decoder = TopicDecoder::new(name, meta.clone())?;
-            let first = decoder.decode(msg)?;
+            let first = decoder.decode(&msg)?;
             let mut reader = Self::with_parts(
                 MessageSource::Mcap(mcap),
                 registry,
@@ -544,7 +544,7 @@ impl<R: Read> EventReader<R> {
             if !self.is_chosen(msg.channel_id) {
                 continue;
             }
-            match self.decoder.decode(msg) {
+            match self.decoder.decode(&msg) {
                 Ok(b) => {
                     self.account(&b);
                     return Some(Ok(b));

@@ -84,17 +84,24 @@ pub fn select_topic(
 /// [`MAX_BATCH_EVENTS`] inside a message (4 KiB make at most 24,576 EVT3 events).
 pub const PAYLOAD_FEED_BYTES: usize = 4096;
 
-/// The rest of an EventPacket's payload, while a message with more events than one batch
-/// holds is decoded batch by batch.
-#[derive(Debug, Clone)]
-struct PendingPayload {
-    msg: MessageRecord,
-    /// Where the undecoded payload bytes lie in `msg.data`.
-    next: usize,
-    end: usize,
+/// Where a batch comes from: the message's fields every batch of it repeats.
+#[derive(Debug, Clone, Copy)]
+struct Part {
+    offset: u64,
+    log_time_ns: u64,
     stamp_ns: i64,
     width: u32,
     height: u32,
+}
+
+/// The rest of an EventPacket's payload, while a message with more events than one batch
+/// holds is decoded batch by batch (a copy of the undecoded bytes: rare, and it lets
+/// [`TopicDecoder::decode`] borrow the message).
+#[derive(Debug, Clone)]
+struct PendingPayload {
+    rest: Vec<u8>,
+    next: usize,
+    part: Part,
 }
 
 /// Decodes the messages of one event topic in stream order, keeping the payload decoder's
@@ -184,7 +191,7 @@ impl TopicDecoder {
     /// Decodes one message of this topic: its first batch. When the message holds more events
     /// than a batch, [`Self::next_part`] gives the rest; a new message may only be decoded
     /// once it returns `None` (the payload decoder's state runs through both).
-    pub fn decode(&mut self, msg: MessageRecord) -> Result<EventBatch, EventsError> {
+    pub fn decode(&mut self, msg: &MessageRecord) -> Result<EventBatch, EventsError> {
         debug_assert!(self.pending.is_none(), "a message's rest was not decoded");
         self.pending = None;
         match self.kind {
@@ -222,19 +229,24 @@ impl TopicDecoder {
                 if self.frame_id.as_deref() != Some(p.frame_id) {
                     self.frame_id = Some(p.frame_id.to_string());
                 }
-                // The payload is a sub-slice of the message: its place, to decode it in parts.
-                let next = p.events.as_ptr() as usize - msg.data.as_ptr() as usize;
-                let pending = PendingPayload {
-                    next,
-                    end: next + p.events.len(),
+                self.sensor = Some((p.width, p.height));
+                self.messages += 1;
+                let part = Part {
+                    offset: msg.offset,
+                    log_time_ns: msg.log_time,
                     stamp_ns: p.stamp_ns,
                     width: p.width,
                     height: p.height,
-                    msg,
                 };
-                self.sensor = Some((pending.width, pending.height));
-                self.messages += 1;
-                self.decode_payload(pending)
+                let (batch, next) = self.decode_payload(p.events, 0, part)?;
+                if next < p.events.len() {
+                    self.pending = Some(PendingPayload {
+                        rest: p.events[next..].to_vec(),
+                        next: 0,
+                        part,
+                    });
+                }
+                Ok(batch)
             }
             MessageKind::EventArray => {
                 let mut sink = EventSink::default();
@@ -244,10 +256,16 @@ impl TopicDecoder {
                 if self.frame_id.as_deref() != Some(h.frame_id) {
                     self.frame_id = Some(h.frame_id.to_string());
                 }
-                let (stamp_ns, width, height) = (h.stamp_ns, h.width, h.height);
-                self.sensor = Some((width, height));
+                self.sensor = Some((h.width, h.height));
                 self.messages += 1;
-                Ok(self.batch(&msg, stamp_ns, width, height, sink))
+                let part = Part {
+                    offset: msg.offset,
+                    log_time_ns: msg.log_time,
+                    stamp_ns: h.stamp_ns,
+                    width: h.width,
+                    height: h.height,
+                };
+                Ok(self.batch(part, sink))
             }
         }
     }
@@ -255,57 +273,61 @@ impl TopicDecoder {
     /// The next batch of the message [`Self::decode`] began, if its payload held more events
     /// than one batch; `None` once the message is done.
     pub fn next_part(&mut self) -> Option<Result<EventBatch, EventsError>> {
-        let pending = self.pending.take()?;
-        Some(self.decode_payload(pending))
+        let mut pending = self.pending.take()?;
+        Some(
+            self.decode_payload(&pending.rest, pending.next, pending.part)
+                .map(|(batch, next)| {
+                    if next < pending.rest.len() {
+                        pending.next = next;
+                        self.pending = Some(pending);
+                    }
+                    batch
+                }),
+        )
     }
 
-    /// Feeds the payload to the codec until the batch is full or the payload ends.
-    fn decode_payload(&mut self, mut p: PendingPayload) -> Result<EventBatch, EventsError> {
+    /// Feeds `payload[next..]` to the codec until the batch is full or the payload ends; the
+    /// batch and where the undecoded bytes begin.
+    fn decode_payload(
+        &mut self,
+        payload: &[u8],
+        mut next: usize,
+        part: Part,
+    ) -> Result<(EventBatch, usize), EventsError> {
         let mut sink = EventSink::default();
-        let remaining = p.end - p.next;
         // A typical density, never more than a batch: the header's length is the file's word.
-        sink.events.reserve((remaining / 2).min(MAX_BATCH_EVENTS));
+        sink.events
+            .reserve(((payload.len() - next) / 2).min(MAX_BATCH_EVENTS));
         if let Some(codec) = self.codec.as_mut() {
-            while p.next < p.end
+            while next < payload.len()
                 && sink.events.len() < MAX_BATCH_EVENTS
                 && sink.triggers.len() < MAX_BATCH_EVENTS
             {
-                let n = PAYLOAD_FEED_BYTES.min(p.end - p.next);
-                let fed = codec.feed(&p.msg.data[p.next..p.next + n], &mut sink);
-                p.next += n;
+                let n = PAYLOAD_FEED_BYTES.min(payload.len() - next);
+                let fed = codec.feed(&payload[next..next + n], &mut sink);
+                next += n;
                 if let Err(e) = fed {
                     codec.end_message();
-                    return Err(self.msg_err(p.msg.offset, e));
+                    return Err(self.msg_err(part.offset, e));
                 }
             }
-            if p.next == p.end {
+            if next == payload.len() {
                 codec.end_message();
             }
         } else {
-            p.next = p.end;
+            next = payload.len();
         }
-        let batch = self.batch(&p.msg, p.stamp_ns, p.width, p.height, sink);
-        if p.next < p.end {
-            self.pending = Some(p);
-        }
-        Ok(batch)
+        Ok((self.batch(part, sink), next))
     }
 
-    fn batch(
-        &self,
-        msg: &MessageRecord,
-        stamp_ns: i64,
-        width: u32,
-        height: u32,
-        sink: EventSink,
-    ) -> EventBatch {
+    fn batch(&self, part: Part, sink: EventSink) -> EventBatch {
         EventBatch {
             message_index: self.messages - 1,
-            offset: msg.offset,
-            log_time_ns: msg.log_time,
-            header_stamp_ns: stamp_ns,
-            width,
-            height,
+            offset: part.offset,
+            log_time_ns: part.log_time_ns,
+            header_stamp_ns: part.stamp_ns,
+            width: part.width,
+            height: part.height,
             events: sink.events,
             triggers: sink.triggers,
             dropped: sink.dropped,

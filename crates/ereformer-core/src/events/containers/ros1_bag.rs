@@ -1247,7 +1247,7 @@ pub fn decode_all(container: &mut dyn MessageContainer) -> Result<u64, EventsErr
             Entry::Occupied(o) => o.into_mut(),
             Entry::Vacant(v) => v.insert(TopicDecoder::new(&file, meta)?),
         };
-        decoder.decode(msg)?;
+        decoder.decode(&msg)?;
         while let Some(part) = decoder.next_part() {
             part?;
         }
@@ -1410,7 +1410,7 @@ pub(crate) mod tests {
                 decoder = Some(TopicDecoder::new(&file, meta)?);
             }
             if let Some(d) = decoder.as_mut() {
-                let mut part = Some(d.decode(msg));
+                let mut part = Some(d.decode(&msg));
                 while let Some(b) = part {
                     stats.add(&b?);
                     part = d.next_part();
@@ -1438,7 +1438,7 @@ pub(crate) mod tests {
             let d = decoders
                 .entry(meta.topic.clone())
                 .or_insert_with(|| TopicDecoder::new(&file, meta).unwrap());
-            events += d.decode(msg).unwrap().events.len() as u64;
+            events += d.decode(&msg).unwrap().events.len() as u64;
             while let Some(part) = d.next_part() {
                 events += part.unwrap().events.len() as u64;
             }
