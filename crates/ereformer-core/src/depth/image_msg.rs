@@ -301,6 +301,11 @@ impl ImageMsg<'_> {
             });
         }
         let mut out = Array2::<f32>::zeros((h, w));
+        if w == 0 {
+            // No pixels, however many rows the header claims: walking 4 billion empty rows
+            // would take seconds.
+            return Ok(out);
+        }
         for (y, mut row) in out.rows_mut().into_iter().enumerate() {
             let src = &self.data[y * step..y * step + row_bytes];
             for (x, v) in row.iter_mut().enumerate() {
@@ -405,6 +410,18 @@ mod tests {
         assert_eq!(&bytes[..4], &9u32.to_le_bytes());
         assert_eq!(bytes.len(), 12 + 4 + 3 + 8 + 4 + 5 + 1 + 4 + 4 + 24);
         assert_eq!(decode_ros1(&bytes).unwrap(), msg);
+    }
+
+    #[test]
+    fn an_image_without_columns_is_empty_at_once() {
+        // Found by fuzzing (depth_image target): 2,717,908,992 rows of width 0 and no data
+        // passed the layout check and were walked row by row.
+        let bytes = b"\x00\x01\x00\x00\x00\xf1Se\x05\x00\x00\x00\x04\x00\x00\x00ca\x00\x00\
+                      \x00\x00\x00\xa2\x00\x00\x00\x00\x06\x00\x00\x0016UC1\x00\x00\x00\x00\x00\
+                      \x00\x00\x00\x00\x00\x00\x00";
+        let msg = decode_cdr(bytes).unwrap();
+        assert_eq!((msg.height, msg.width), (0xa200_0000, 0));
+        assert_eq!(msg.depth_metres().unwrap().dim(), (0xa200_0000, 0));
     }
 
     #[test]
