@@ -712,6 +712,33 @@ def small_aedat4(path, keep_events=40, keep_packets=2):
     return seeds
 
 
+# ---- HDF5 ----
+
+
+def shrink_contiguous_hdf5(b, n, row_bytes, keep):
+    """An HDF5 file (superblock 0) whose last object is a contiguous dataset of `n` rows of
+    `row_bytes`, cut to its first `keep` rows: the dataspace dimensions, the layout's size and
+    the superblock's end-of-file address patched in place. None if the file is not like that."""
+    if b[:8] != b"\x89HDF\r\n\x1a\n" or b[8] != 0:
+        return None
+    dims = struct.pack("<Q", n)
+    size = struct.pack("<Q", n * row_bytes)
+    at = b.find(size)
+    if at < 8:
+        return None
+    addr = struct.unpack_from("<Q", b, at - 8)[0]
+    if addr + n * row_bytes != len(b):
+        return None
+    out = bytearray(b[: addr + keep * row_bytes])
+    i = out.find(dims)
+    while 0 <= i < addr:
+        struct.pack_into("<Q", out, i, keep)
+        i = out.find(dims, i + 8)
+    struct.pack_into("<Q", out, at, keep * row_bytes)
+    struct.pack_into("<Q", out, 40, len(out))
+    return bytes(out)
+
+
 # ---- depth images, checkpoints, configs ----
 
 
@@ -1051,15 +1078,55 @@ def main():
             out.put_ctrl("aedat4", f"{path.stem}.small{k}", s, variants=2)
             out.put("recording", f"{path.stem}.small{k}.aedat4", bytes([0x05]) + s)
 
-    # HDF5: whole files (they do not shrink without an HDF5 writer), cut to max_len.
+    # HDF5: the whole files (chunked and compressed ones do not shrink without an HDF5
+    # writer), and the contiguous MVSEC-style file cut to a few rows.
     for path in sorted(fmt.glob("*.h5")) + sorted(fmt.glob("*.hdf5")):
         raw = path.read_bytes()
         out.put("hdf5", path.name, raw)
         out.put("recording", path.name, bytes([0x06 | 0x20]) + raw)
+        events = json.loads((fmt / "EXPECTED.json").read_text())["files"].get(path.name, {})
+        for topic in events.get("topics", []):
+            for keep in (1, 40):
+                small = shrink_contiguous_hdf5(raw, topic.get("events", 0), 32, keep)
+                if small is not None:
+                    out.put("hdf5", f"{path.stem}.{keep}rows", small)
+                    out.put("recording", f"{path.stem}.{keep}rows.hdf5", bytes([0x06 | 0x20]) + small)
+                    out.put("recording", f"{path.stem}.{keep}rows.size.hdf5", bytes([0x16]) + small)
 
-    # Depth images.
+    # Blosc buffers: the DSEC file's own chunks (found by their headers), and zlib ones
+    # written here (one block split into per-byte streams, and not split).
+    for path in sorted(fmt.glob("*.h5")):
+        raw = path.read_bytes()
+        found = 0
+        for i in range(len(raw) - 16):
+            ver, vcodec, flags, typesize = raw[i : i + 4]
+            nbytes, blocksize, cbytes = struct.unpack_from("<III", raw, i + 4)
+            if ver not in (1, 2) or flags >> 5 != 4 or typesize not in (1, 2, 4, 8):
+                continue
+            if not (16 < cbytes <= min(len(raw) - i, max_len["blosc"] - 4)) or not (0 < blocksize <= nbytes <= 1 << 24):
+                continue
+            out.put("blosc", f"{path.stem}.{i}", struct.pack("<I", nbytes) + raw[i : i + cbytes])
+            found += 1
+            if found == 8:
+                break
     import array
 
+    data = array.array("I", [i * 7 for i in range(512)]).tobytes()
+    n = len(data)
+    for flags, split in ((0x01, True), (0x04 | 0x10, False), (0x00 | 0x10, False), (0x02, False)):
+        flags |= 3 << 5
+        if flags & 0x02:
+            body = data
+            block = b""
+        else:
+            shuffled = bytes(data[j * 4 + b] for b in range(4) for j in range(n // 4)) if flags & 0x01 else data
+            streams = [shuffled[k * (n // 4) : (k + 1) * (n // 4)] for k in range(4)] if split else [shuffled]
+            block = b"".join(struct.pack("<i", len(c)) + c for c in (zlib.compress(s_) for s_ in streams))
+            body = struct.pack("<i", 16 + 4) + block
+        buf = bytes([2, 1, flags, 4]) + struct.pack("<III", n, n, 16 + len(body)) + body
+        out.put("blosc", f"zlib.{flags:02x}", struct.pack("<I", n) + buf)
+
+    # Depth images.
     for h, w in ((2, 3), (4, 4), (0, 5)):
         f32 = array.array("f", [1.5 + i for i in range(h * w)]).tobytes()
         u16 = array.array("H", [i * 100 for i in range(h * w)]).tobytes()

@@ -45,7 +45,7 @@
 //! path in the message and, as offset, the file address of the object concerned (its object
 //! header) or of the failing structure where the HDF5 reader names one.
 
-mod blosc;
+pub mod blosc;
 
 use std::path::{Path, PathBuf};
 
