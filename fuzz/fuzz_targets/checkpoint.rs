@@ -25,18 +25,35 @@ libfuzzer_sys::fuzz_target!(|data: &[u8]| {
         }
     };
     if verbose() {
-        eprintln!("{:?}: {} tensors", ckpt.format, ckpt.tensors.len());
+        eprintln!("{:?}: {} tensors", ckpt.format, ckpt.len());
     }
-    for t in ckpt.tensors.values() {
-        let n = match &t.values {
-            TensorValues::F32(v) => v.len(),
-            TensorValues::I64(v) => v.len(),
+    // Every tensor read at its stated shape has every value (the readers check sizes), or is
+    // refused (over the cap, a bad view) with an error; asking for another shape is an error.
+    let keys: Vec<String> = ckpt.keys().map(str::to_owned).collect();
+    for key in &keys {
+        let Some(shape) = ckpt.shape(key).map(<[usize]>::to_vec) else {
+            continue;
         };
-        // Every value of the stated shape is there (the readers check sizes).
-        assert_eq!(
-            Some(n),
-            t.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))
-        );
+        // A view may claim far more elements than the file stores (a torch `expand`): reading
+        // one is allowed up to the checkpoint's cap, which is the defence; past 64 MiB here
+        // the fuzzer would only measure the cap against its own RSS limit.
+        let elements = shape.iter().try_fold(1u64, |a, &d| a.checked_mul(d as u64));
+        if elements.is_none_or(|n| n > 16 << 20) {
+            continue;
+        }
+        if let Ok(t) = ckpt.read(key, &shape) {
+            let n = match &t.values {
+                TensorValues::F32(v) => v.len(),
+                TensorValues::I64(v) => v.len(),
+            };
+            assert_eq!(
+                Some(n),
+                shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))
+            );
+        }
+        let mut other = shape.clone();
+        other.push(2);
+        assert!(ckpt.read(key, &other).is_err(), "{key}: a shape it does not have");
     }
     let _ = ckpt.parameter_count();
     if let Ok(derived) = EreformerConfig::from_weights(&ckpt) {

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use ereformer_core::model::config::EreformerConfig;
-use ereformer_core::weights::{Checkpoint, CheckpointFormat, RawTensor, TensorValues};
+use ereformer_core::weights::{Checkpoint, RawTensor, TensorValues};
 use serde_json::Value;
 
 fn tensor(shape: Vec<usize>) -> RawTensor {
@@ -52,13 +52,8 @@ fn checkpoint(shape_bytes: &[u8], model_config: Option<Value>) -> Checkpoint {
             tensor(vec![d(8 + 2 * i, 169), d(9 + 2 * i, 2 + i)]),
         );
     }
-    Checkpoint {
-        path: PathBuf::from("fuzz.safetensors"),
-        format: CheckpointFormat::Safetensors,
-        tensors,
-        model_config: model_config.clone(),
-        full_config: model_config,
-    }
+    // Only the shapes matter here: the configuration is derived without reading values.
+    Checkpoint::in_memory(PathBuf::from("fuzz.safetensors"), tensors, model_config)
 }
 
 libfuzzer_sys::fuzz_target!(|data: &[u8]| {
