@@ -4,7 +4,8 @@
 use burn::tensor::Device;
 use criterion::{criterion_group, criterion_main, Criterion};
 use ereformer_core::model::cpu::attention::window_attention;
-use ereformer_core::model::cpu::gemm::{gemm_with, packed_gemm, GemmBackend, Mat, PackedB};
+use ereformer_core::model::cpu::gemm::{gemm_with, packed_gemm, GemmBackend, PackedB};
+use ereformer_core::model::cpu::view::Mat;
 use ereformer_core::model::cpu::{CpuNetwork, Workspace};
 use ereformer_core::model::{Ereformer, Preset};
 

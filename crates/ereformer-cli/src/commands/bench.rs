@@ -8,8 +8,9 @@ use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use ereformer_core::engine::{BackendPath, Engine, EngineConfig, LoadOptions};
 use ereformer_core::model::cpu::gemm::{
-    gemm as native_gemm, packed_gemm, set_gemm_backend, GemmBackend, Mat, PackedB,
+    gemm as native_gemm, packed_gemm, set_gemm_backend, GemmBackend, PackedB,
 };
+use ereformer_core::model::cpu::view::Mat;
 use ereformer_core::model::flops::{count, GrvitForm};
 use ereformer_core::model::{Ereformer, Preset, Stage, Trace};
 use serde::Serialize;

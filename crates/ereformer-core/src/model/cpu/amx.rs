@@ -40,7 +40,10 @@
 //! and AVX512-BF16 (which splits the activations), and the kernel granted this process the tile
 //! state (Linux `arch_prctl`).
 
-use super::gemm::Epilogue;
+use super::isa::tile_unit_available;
+use super::kernels::Epilogue;
+use super::threads::for_each_task;
+use super::view::BlockMut;
 use std::cell::RefCell;
 
 /// Inner rows of one chunk (one tile's depth in bf16).
@@ -49,54 +52,6 @@ const CHUNK: usize = 32;
 const ROWS: usize = 32;
 /// u16 values of one tile (16 rows of 64 bytes).
 const TILE: usize = 512;
-
-/// Whether this CPU has AMX-BF16 and the OS lets this process use the tile registers
-/// (asked once; the permission is per process).
-pub fn available() -> bool {
-    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *AVAILABLE.get_or_init(detect)
-}
-
-#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
-fn detect() -> bool {
-    use std::arch::x86_64::__cpuid_count;
-    let leaf7 = __cpuid_count(7, 0);
-    let (amx_bf16, amx_tile) = (leaf7.edx & (1 << 22) != 0, leaf7.edx & (1 << 24) != 0);
-    // The activations' split uses AVX512-BF16 (every AMX CPU so far has it).
-    let vector = std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-        && std::arch::is_x86_feature_detected!("avx512bf16");
-    if !(amx_bf16 && amx_tile && vector) {
-        return false;
-    }
-    // Palette 1 must offer at least eight tiles of 16 rows × 64 bytes (every AMX CPU so far).
-    // Leaf 0x1D exists when AMX-TILE is reported.
-    let palette = __cpuid_count(0x1D, 1);
-    let (bytes_per_row, names, max_rows) = (
-        palette.ebx & 0xFFFF,
-        palette.ebx >> 16,
-        palette.ecx & 0xFFFF,
-    );
-    if bytes_per_row < 64 || names < 8 || max_rows < 16 {
-        return false;
-    }
-    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-    const XFEATURE_XTILEDATA: libc::c_long = 18;
-    // SAFETY: asks the kernel for the tile-data state component; no memory is passed.
-    let granted = unsafe {
-        libc::syscall(
-            libc::SYS_arch_prctl,
-            ARCH_REQ_XCOMP_PERM,
-            XFEATURE_XTILEDATA,
-        )
-    };
-    granted == 0
-}
-
-#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
-fn detect() -> bool {
-    false
-}
 
 /// Nearest bf16 (ties to even) and what it leaves, as f32.
 #[inline(always)]
@@ -722,7 +677,7 @@ unsafe fn multiply_rows(
             ldc,
             rows,
         );
-        epilogue.apply(true, ct, ldc, rows, col0, cols);
+        epilogue.apply(true, BlockMut::from_raw(ct, rows, cols, ldc), col0);
         if rows == ROWS && cols == 32 {
             kernel(b0, b1, ct, ldc * 4, accumulate);
         } else {
@@ -741,7 +696,7 @@ unsafe fn multiply_rows(
                 std::ptr::copy_nonoverlapping(e.add(r * 32), ct.add(r * ldc), cols);
             }
         }
-        epilogue.apply(false, ct, ldc, rows, col0, cols);
+        epilogue.apply(false, BlockMut::from_raw(ct, rows, cols, ldc), col0);
     }
 }
 
@@ -775,7 +730,7 @@ pub fn gemm_rows(
     threads: bool,
 ) {
     assert!(
-        available(),
+        tile_unit_available(),
         "the AMX path needs AMX-BF16 and the OS's tile permission"
     );
     let n = tp.n;
@@ -797,12 +752,12 @@ pub fn gemm_rows(
         let first_chunk = (from / tp.seg) * tp.seg_chunks;
         let pairs = tp.panels / 2;
         let row_blocks = m.div_ceil(ROWS);
-        let cptr = super::gemm::SendPtr(c.as_mut_ptr());
+        let cptr = super::threads::SharedMut::new(c);
         let run = |rb: usize, group: std::ops::Range<usize>| {
             let r0 = rb * ROWS;
             let rows = ROWS.min(m - r0);
             PACKED.with(|packed| {
-                // SAFETY: `available()` was asserted; `a` holds the block's rows (asserted
+                // SAFETY: `tile_unit_available()` was asserted; `a` holds the block's rows (asserted
                 // above); tasks write disjoint 32×32 tiles of C, rows `r0..r0 + rows < m`.
                 unsafe {
                     row_block_product(
@@ -813,7 +768,7 @@ pub fn gemm_rows(
                         first_chunk,
                         segments,
                         group,
-                        cptr.get().wrapping_add(r0 * ldc),
+                        cptr.at(r0 * ldc),
                         ldc,
                         accumulate,
                         epilogue,
@@ -822,7 +777,7 @@ pub fn gemm_rows(
                 }
             });
         };
-        super::gemm::for_each_task(threads, 2 * m * n * len, row_blocks, pairs, 1, run);
+        for_each_task(threads, 2 * m * n * len, row_blocks, pairs, 1, run);
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("AMX is x86-64 only");
@@ -916,7 +871,7 @@ pub fn ffn_rows(
     threads: bool,
 ) {
     assert!(
-        available(),
+        tile_unit_available(),
         "the AMX path needs AMX-BF16 and the OS's tile permission"
     );
     let (c, hd) = (fc1.k, fc1.n);
@@ -941,7 +896,7 @@ pub fn ffn_rows(
     }
     #[cfg(target_arch = "x86_64")]
     {
-        let xptr = super::gemm::SendPtr(x.as_mut_ptr());
+        let xptr = super::threads::SharedMut::new(x);
         let run = |rb: usize| {
             let r0 = rb * ROWS;
             let rows = ROWS.min(m - r0);
@@ -949,14 +904,13 @@ pub fn ffn_rows(
                 let scratch = &mut *scratch.borrow_mut();
                 // SAFETY: this task alone reads and writes rows `r0..r0 + rows` of `x`
                 // (inside it: asserted above).
-                let xr =
-                    unsafe { std::slice::from_raw_parts_mut(xptr.get().add(r0 * c), rows * c) };
+                let xr = unsafe { std::slice::from_raw_parts_mut(xptr.at(r0 * c), rows * c) };
                 scratch.normed.resize(rows * c, 0.0);
                 for (row, out) in xr.chunks(c).zip(scratch.normed.chunks_mut(c)) {
                     norm(row, out);
                 }
                 scratch.hidden.resize(rows * hd, 0.0);
-                // SAFETY: `available()` was asserted; the scratch rows hold `rows` rows of `c`
+                // SAFETY: `tile_unit_available()` was asserted; the scratch rows hold `rows` rows of `c`
                 // and `hd` values, `xr` `rows` rows of `c`; the panels chain (asserted).
                 unsafe {
                     row_block_product(
@@ -1029,7 +983,7 @@ pub fn conv3x3_rows(
     c: &mut [f32],
 ) {
     assert!(
-        available(),
+        tile_unit_available(),
         "the AMX path needs AMX-BF16 and the OS's tile permission"
     );
     assert!(
@@ -1066,7 +1020,7 @@ pub fn conv3x3_rows(
             .flat_map(|t| (0..seg_chunks).map(move |q| ((t / 3) * wp + t % 3, q)))
             .map(|(off, q)| (off * stride + q * 3 * CHUNK) * 2)
             .collect();
-        // SAFETY: `available()` implies AVX-512F/BW, AVX512-BF16 and the tile permission;
+        // SAFETY: `tile_unit_available()` implies AVX-512F/BW, AVX512-BF16 and the tile permission;
         // the map holds `pixels + 32` split pixels (the input range is asserted above), and a
         // block at `r0 < rows` reads pixels below `r0 + 32 + 2·wp + 2 ≤ pixels + 32`; `c`
         // holds `rows` rows of `n`.
@@ -1183,7 +1137,7 @@ mod tests {
     /// loop's bound is about k·2⁻²⁴ of it).
     #[test]
     fn tile_convolution_matches_f64() {
-        if !available() {
+        if !tile_unit_available() {
             eprintln!("skipped: this CPU or OS offers no AMX-BF16 (the AVX-512 path runs instead)");
             return;
         }
@@ -1271,7 +1225,7 @@ mod tests {
 
     #[test]
     fn tile_products_match_f64_at_every_edge() {
-        if !available() {
+        if !tile_unit_available() {
             eprintln!("skipped: this CPU or OS offers no AMX-BF16 (the AVX-512 path runs instead)");
             return;
         }
@@ -1296,7 +1250,7 @@ mod tests {
 
     #[test]
     fn fused_ffn_is_the_separate_passes_bit_for_bit() {
-        if !available() {
+        if !tile_unit_available() {
             eprintln!("skipped: this CPU or OS offers no AMX-BF16 (the AVX-512 path runs instead)");
             return;
         }

@@ -5,8 +5,9 @@ use std::cell::RefCell;
 
 use super::threads;
 
-use super::gemm::{gemm_serial, Mat};
-use super::kernels::{layer_norm_row, softmax_in_place, softmax_row};
+use super::gemm::gemm_serial;
+use super::kernels::{layer_norm_row, softmax_in_place, softmax_row, LnParams};
+use super::view::Mat;
 use crate::model::grid::{relative_position_index, Grid};
 
 /// Marks a padded window slot (its input is exactly zero, quirk 3).
@@ -187,14 +188,6 @@ impl CpuWindows {
             }
         });
     }
-}
-
-/// A layer norm's parameters.
-#[derive(Debug, Clone)]
-pub struct LnParams {
-    pub gamma: Vec<f32>,
-    pub beta: Vec<f32>,
-    pub eps: f32,
 }
 
 /// The relative position bias of one block expanded to `[heads, ws², ws²]`.

@@ -11,7 +11,9 @@
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use super::isa::{isa, Isa};
-use super::threads;
+use super::kernels::Epilogue;
+use super::threads::{self, for_each_task, SharedMut};
+use super::view::{BlockMut, Mat};
 
 /// Which library runs the large products.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -35,47 +37,6 @@ pub fn gemm_backend() -> GemmBackend {
         1 => GemmBackend::MatrixMultiplyThreaded,
         2 => GemmBackend::Gemm,
         _ => GemmBackend::MatrixMultiply,
-    }
-}
-
-/// A strided read-only matrix view.
-#[derive(Clone, Copy)]
-pub struct Mat<'a> {
-    pub data: &'a [f32],
-    pub rows: usize,
-    pub cols: usize,
-    pub rs: usize,
-    pub cs: usize,
-}
-
-impl<'a> Mat<'a> {
-    /// Row-major with row stride `rs`.
-    pub fn rm(data: &'a [f32], rows: usize, cols: usize, rs: usize) -> Self {
-        Self {
-            data,
-            rows,
-            cols,
-            rs,
-            cs: 1,
-        }
-    }
-
-    /// The transpose of a row-major `[cols, rows]` matrix with row stride `rs`.
-    pub fn tr(data: &'a [f32], rows: usize, cols: usize, rs: usize) -> Self {
-        Self {
-            data,
-            rows,
-            cols,
-            rs: 1,
-            cs: rs,
-        }
-    }
-
-    fn check(&self) {
-        if self.rows > 0 && self.cols > 0 {
-            let last = (self.rows - 1) * self.rs + (self.cols - 1) * self.cs;
-            assert!(last < self.data.len(), "matrix view out of bounds");
-        }
     }
 }
 
@@ -147,7 +108,7 @@ pub fn gemm_with(
         if n >= 128 {
             // Few rows, many outputs (the coarse scales): column blocks of B and C.
             let per = n.div_ceil(tasks).div_ceil(32) * 32;
-            let cptr = SendPtr(c.as_mut_ptr());
+            let cptr = SharedMut::new(c);
             threads::for_each(n.div_ceil(per), |i| {
                 let c0 = i * per;
                 let block = Mat {
@@ -157,7 +118,7 @@ pub fn gemm_with(
                 };
                 // SAFETY: the blocks write disjoint columns of C, all inside `c` (checked
                 // above), and the views of A and B were checked too.
-                unsafe { serial_product(backend, a, block, cptr.get().add(c0), rsc, accumulate) }
+                unsafe { serial_product(backend, a, block, cptr.at(c0), rsc, accumulate) }
             });
             return;
         }
@@ -378,11 +339,10 @@ fn micro_portable<const R: usize>(
     lda: usize,
     bp: &[f32],
     k: usize,
-    c: &mut [f32],
-    ldc: usize,
-    cols: usize,
+    mut c: BlockMut,
     accumulate: bool,
 ) {
+    let cols = c.cols();
     let mut acc = [[0.0f32; NB]; R];
     for (kk, b) in bp.chunks_exact(NB).take(k).enumerate() {
         for r in 0..R {
@@ -393,7 +353,7 @@ fn micro_portable<const R: usize>(
         }
     }
     for (r, a) in acc.iter().enumerate() {
-        let row = &mut c[r * ldc..r * ldc + cols];
+        let row = c.row(r);
         if accumulate {
             for (y, v) in row.iter_mut().zip(a) {
                 *y += v;
@@ -684,34 +644,32 @@ fn tile_rows(level: Isa) -> usize {
     }
 }
 
-/// One tile of `rows ≤ tile_rows(level)` rows × `panels` (1 or 2) adjacent panels, `cols` of
-/// their columns stored: dispatches on the level and the row count. `bp` starts at the first
-/// panel's row of the product's first k; the second panel starts `panel_stride` later.
+/// One tile of `c.rows() ≤ tile_rows(level)` rows × `panels` (1 or 2) adjacent panels, the
+/// block `c` (`c.cols()` of the panels' columns) stored: dispatches on the level and the row
+/// count. `bp` starts at the first panel's row of the product's first k; the second panel
+/// starts `panel_stride` later.
 #[allow(clippy::too_many_arguments)]
 fn tile(
     level: Isa,
-    rows: usize,
     a: &[f32],
     lda: usize,
     bp: &[f32],
     panel_stride: usize,
     panels: usize,
     k: usize,
-    c: &mut [f32],
-    ldc: usize,
-    cols: usize,
+    mut c: BlockMut,
     accumulate: bool,
 ) {
+    let (rows, cols, ldc) = (c.rows(), c.cols(), c.ld());
     assert!(rows >= 1 && rows <= tile_rows(level) && (1..=2).contains(&panels));
     assert!(cols > (panels - 1) * NB && cols <= panels * NB);
     assert!(a.len() > (rows - 1) * lda + k - 1);
     assert!(bp.len() >= (panels - 1) * panel_stride + k * NB);
-    assert!(c.len() >= (rows - 1) * ldc + cols);
     #[cfg(target_arch = "x86_64")]
     if level == Isa::Avx512 {
         let (a, bp, c) = (a.as_ptr(), bp.as_ptr(), c.as_mut_ptr());
         // SAFETY: `isa()` reported AVX-512; the slices hold the rows and panel rows the kernel
-        // reads and the tile it writes (asserted above).
+        // reads (asserted above), and it writes exactly the block `c` owns.
         unsafe {
             if panels == 2 {
                 micro_avx512::<2>(rows, a, lda, bp, panel_stride, k, c, ldc, cols, accumulate)
@@ -723,25 +681,24 @@ fn tile(
     }
     if panels == 2 {
         // Two 16-column tiles (AVX2 has registers for one).
-        tile(level, rows, a, lda, bp, 0, 1, k, c, ldc, NB, accumulate);
+        let (left, right) = c.split_cols(NB);
+        tile(level, a, lda, bp, 0, 1, k, left, accumulate);
         return tile(
             level,
-            rows,
             a,
             lda,
             &bp[panel_stride..],
             0,
             1,
             k,
-            &mut c[NB..],
-            ldc,
-            cols - NB,
+            right,
             accumulate,
         );
     }
     #[cfg(target_arch = "x86_64")]
     if level == Isa::Avx2 {
-        // SAFETY: `isa()` reported AVX2 and FMA; bounds as asserted above.
+        // SAFETY: `isa()` reported AVX2 and FMA; `a` and `bp` as asserted above; the kernel
+        // writes exactly the block `c` owns.
         unsafe {
             micro_avx2(
                 rows,
@@ -759,7 +716,7 @@ fn tile(
     }
     macro_rules! go {
         ($r:literal) => {
-            micro_portable::<$r>(a, lda, bp, k, c, ldc, cols, accumulate)
+            micro_portable::<$r>(a, lda, bp, k, c, accumulate)
         };
     }
     match rows {
@@ -769,63 +726,6 @@ fn tile(
         3 => go!(3),
         2 => go!(2),
         _ => go!(1),
-    }
-}
-
-/// What a product does to each block of C around computing it, while the block is in L1: the
-/// layers' bias and the FFN's GELU, without a pass of their own over C (and without a
-/// parallel loop of their own). The arithmetic and its order are those of the separate
-/// passes, so the results are the same bit for bit.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Epilogue<'a> {
-    None,
-    /// `C ← A·B + b` (or `C ← (C + A·B) + b` when accumulating).
-    Bias(&'a [f32]),
-    /// `C ← GELU(A·B + b)`.
-    BiasGelu(&'a [f32]),
-    /// `C ← GELU(A·B)`.
-    Gelu,
-    /// `C ← (C + b) + A·B`: the bias goes into C before the product adds to it.
-    BiasFirst(&'a [f32]),
-}
-
-impl Epilogue<'_> {
-    /// Panics unless a bias covers the product's `n` columns.
-    fn check(&self, n: usize) {
-        if let Self::Bias(b) | Self::BiasGelu(b) | Self::BiasFirst(b) = self {
-            assert!(b.len() >= n, "a bias of {} for {n} outputs", b.len());
-        }
-    }
-
-    /// Applies the part that comes before the product (`before`) or after it to the `rows` ×
-    /// `cols` block of C at `c` (row stride `ldc`), whose first column is column `col0`.
-    ///
-    /// # Safety
-    /// `c` points at that block, in bounds and accessed by nothing else meanwhile.
-    pub(super) unsafe fn apply(
-        self,
-        before: bool,
-        c: *mut f32,
-        ldc: usize,
-        rows: usize,
-        col0: usize,
-        cols: usize,
-    ) {
-        if rows == 0 || cols == 0 {
-            return;
-        }
-        let block = || unsafe { std::slice::from_raw_parts_mut(c, (rows - 1) * ldc + cols) };
-        use super::kernels::{add_rows, bias_gelu_rows};
-        match (self, before) {
-            (Self::BiasFirst(b), true) | (Self::Bias(b), false) => {
-                add_rows(block(), rows, ldc, &b[col0..col0 + cols])
-            }
-            (Self::BiasGelu(b), false) => {
-                bias_gelu_rows(block(), rows, ldc, cols, Some(&b[col0..col0 + cols]))
-            }
-            (Self::Gelu, false) => bias_gelu_rows(block(), rows, ldc, cols, None),
-            _ => {}
-        }
     }
 }
 
@@ -874,11 +774,9 @@ pub fn packed_gemm_rows(
                 c[r * ldc..r * ldc + n].fill(0.0);
             }
         }
-        // SAFETY: C's view was checked above.
-        unsafe {
-            epilogue.apply(true, c.as_mut_ptr(), ldc, m, 0, n);
-            epilogue.apply(false, c.as_mut_ptr(), ldc, m, 0, n);
-        }
+        let mut block = BlockMut::new(c, m, n, ldc);
+        epilogue.apply(true, block.reborrow(), 0);
+        epilogue.apply(false, block, 0);
         return;
     }
     let panels_f32 = match &pb.store {
@@ -897,8 +795,7 @@ pub fn packed_gemm_rows(
     let panels = n.div_ceil(NB);
     let row_blocks = m.div_ceil(MC);
     let panel_stride = pb.k * NB;
-    let cptr = SendPtr(c.as_mut_ptr());
-    let c_len = c.len();
+    let cptr = SharedMut::new(c);
     let run = |rb: usize, group: std::ops::Range<usize>| {
         let r0 = rb * MC;
         let rows = MC.min(m - r0);
@@ -908,72 +805,35 @@ pub fn packed_gemm_rows(
             let cols = (span * NB).min(n - p * NB);
             let start = (p * pb.k + from) * NB;
             let bp = &panels_f32[start..start + (span - 1) * panel_stride + k * NB];
+            // SAFETY: rows `r0..r0 + rows` × columns `p·NB..p·NB + cols` lie inside `c` (its
+            // view was checked above), and no other task has this row block and these panels.
+            let mut block =
+                unsafe { BlockMut::from_raw(cptr.at(r0 * ldc + p * NB), rows, cols, ldc) };
             // The epilogue on the whole row block × panel span at once (48 × 32 floats, in L1).
-            let block = cptr.get().wrapping_add(r0 * ldc + p * NB);
-            // SAFETY: the block's rows × columns lie inside `c` and belong to this task.
-            unsafe { epilogue.apply(true, block, ldc, rows, p * NB, cols) };
+            epilogue.apply(true, block.reborrow(), p * NB);
             let mut r = 0;
             while r < rows {
                 let tr = mr.min(rows - r);
                 let at = (r0 + r) * lda;
-                let ct = (r0 + r) * ldc + p * NB;
-                // SAFETY: tasks write disjoint tiles (distinct row blocks or panels) of C, all
-                // inside `c` (bounds checked above); C is not read by anyone else meanwhile.
-                let cs = unsafe { std::slice::from_raw_parts_mut(cptr.get().add(ct), c_len - ct) };
+                let part = block.reborrow().sub_rows(r, tr);
                 tile(
                     level,
-                    tr,
                     &a[at..],
                     lda,
                     bp,
                     panel_stride,
                     span,
                     k,
-                    cs,
-                    ldc,
-                    cols,
+                    part,
                     accumulate,
                 );
                 r += tr;
             }
-            // SAFETY: as above.
-            unsafe { epilogue.apply(false, block, ldc, rows, p * NB, cols) };
+            epilogue.apply(false, block, p * NB);
             p += span;
         }
     };
     for_each_task(threads, 2 * m * n * k, row_blocks, panels, pair, run);
-}
-
-/// Runs the tasks of a product cut into `row_blocks` blocks of rows × groups of `units` column
-/// units (a group holds a multiple of `multiple` units): `run(row_block, units of the group)`.
-/// With `threads` and at least 2²¹ flops (`flop`), as many tasks as keep every worker busy
-/// twice over, splitting the columns only when the row blocks are too few; else serially.
-pub(super) fn for_each_task(
-    threads: bool,
-    flop: usize,
-    row_blocks: usize,
-    units: usize,
-    multiple: usize,
-    run: impl Fn(usize, std::ops::Range<usize>) + Sync,
-) {
-    let workers = if threads && flop >= 1 << 21 {
-        threads::current_num_threads()
-    } else {
-        1
-    };
-    let groups = (2 * workers).div_ceil(row_blocks).clamp(1, units);
-    let per_group = units.div_ceil(groups).next_multiple_of(multiple);
-    let groups = units.div_ceil(per_group);
-    let task = |t: usize| {
-        let (rb, g) = (t / groups, t % groups);
-        run(rb, g * per_group..((g + 1) * per_group).min(units));
-    };
-    let tasks = row_blocks * groups;
-    if workers > 1 && tasks > 1 {
-        threads::for_each(tasks, task);
-    } else {
-        (0..tasks).for_each(task);
-    }
 }
 
 /// `C (+)= A·B` with pre-packed B (all of its rows), parallel.
@@ -1118,19 +978,6 @@ impl Linear {
     /// The layer's output for an input of zeros: its bias, or zeros without one.
     pub fn bias_or_zero(&self) -> Vec<f32> {
         self.bias.clone().unwrap_or_else(|| vec![0.0; self.d_out])
-    }
-}
-
-/// A raw pointer that may cross threads (disjoint writes only).
-#[derive(Clone, Copy)]
-pub(super) struct SendPtr(pub(super) *mut f32);
-// SAFETY: used only for writes to disjoint parts of one buffer, joined before it is read.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    pub(super) fn get(self) -> *mut f32 {
-        self.0
     }
 }
 
@@ -1300,13 +1147,13 @@ mod tests {
             // C = GELU(A·W + b), and GELU(A·W) without a bias.
             let mut want = vec![0.0; m * n];
             layer.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
-            bias_gelu_rows(&mut want, m, n, n, Some(&b));
+            bias_gelu_rows(BlockMut::new(&mut want, m, n, n), Some(&b));
             let mut got = vec![0.0; m * n];
             layer.forward_gelu(&a, m, k, &mut got);
             assert_eq!(want, got, "bias and GELU, n = {n}");
             let mut want = vec![0.0; m * n];
             plain.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
-            bias_gelu_rows(&mut want, m, n, n, Some(&vec![0.0; n]));
+            bias_gelu_rows(BlockMut::new(&mut want, m, n, n), Some(&vec![0.0; n]));
             let mut got = vec![0.0; m * n];
             plain.forward_gelu(&a, m, k, &mut got);
             assert_eq!(want, got, "GELU without a bias, n = {n}");
@@ -1337,33 +1184,30 @@ mod tests {
                         let mut got = vec![0.5; rows * n];
                         for r0 in (0..rows).step_by(MR) {
                             let tr = MR.min(rows - r0);
+                            let block = BlockMut::new(&mut want[r0 * n..], tr, cols, n);
+                            let a = &a[r0 * k..];
                             tile(
                                 Isa::Portable,
-                                tr,
-                                &a[r0 * k..],
+                                a,
                                 k,
                                 pb.panels(),
                                 stride,
                                 panels,
                                 k,
-                                &mut want[r0 * n..],
-                                n,
-                                cols,
+                                block,
                                 accumulate,
                             );
                         }
+                        let block = BlockMut::new(&mut got, rows, cols, n);
                         tile(
                             level,
-                            rows,
                             &a,
                             k,
                             pb.panels(),
                             stride,
                             panels,
                             k,
-                            &mut got,
-                            n,
-                            cols,
+                            block,
                             accumulate,
                         );
                         let diff = max_diff(&want, &got);

@@ -195,7 +195,7 @@ pub fn conv3x3_tiled(
                     tile,
                     cout,
                     t > 0,
-                    super::gemm::Epilogue::None,
+                    super::kernels::Epilogue::None,
                     false,
                 );
             }

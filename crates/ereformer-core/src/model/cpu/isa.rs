@@ -49,7 +49,7 @@ pub fn detected() -> Isa {
     {
         use std::arch::is_x86_feature_detected as has;
         if has!("avx512f") && has!("avx512vl") && has!("avx512dq") && has!("avx2") && has!("fma") {
-            return if super::amx::available() {
+            return if tile_unit_available() {
                 Isa::Amx
             } else {
                 Isa::Avx512
@@ -60,6 +60,54 @@ pub fn detected() -> Isa {
         }
     }
     Isa::Portable
+}
+
+/// Whether this CPU has AMX-BF16 and the OS lets this process use the tile registers
+/// (asked once; the permission is per process).
+pub fn tile_unit_available() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVAILABLE.get_or_init(detect_tile_unit)
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect_tile_unit() -> bool {
+    use std::arch::x86_64::__cpuid_count;
+    let leaf7 = __cpuid_count(7, 0);
+    let (amx_bf16, amx_tile) = (leaf7.edx & (1 << 22) != 0, leaf7.edx & (1 << 24) != 0);
+    // The activations' split uses AVX512-BF16 (every AMX CPU so far has it).
+    let vector = std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512bf16");
+    if !(amx_bf16 && amx_tile && vector) {
+        return false;
+    }
+    // Palette 1 must offer at least eight tiles of 16 rows × 64 bytes (every AMX CPU so far).
+    // Leaf 0x1D exists when AMX-TILE is reported.
+    let palette = __cpuid_count(0x1D, 1);
+    let (bytes_per_row, names, max_rows) = (
+        palette.ebx & 0xFFFF,
+        palette.ebx >> 16,
+        palette.ecx & 0xFFFF,
+    );
+    if bytes_per_row < 64 || names < 8 || max_rows < 16 {
+        return false;
+    }
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: asks the kernel for the tile-data state component; no memory is passed.
+    let granted = unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        )
+    };
+    granted == 0
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect_tile_unit() -> bool {
+    false
 }
 
 /// The level the kernels use: [`detected`], capped by `EREFORMER_CPU_ISA` when it is set

@@ -6,6 +6,7 @@
 //! feature detection ([`super::isa`]), so binaries still run on CPUs without AVX-512.
 
 use super::threads;
+use super::view::BlockMut;
 
 /// Compiles `$body` for AVX-512 and AVX2+FMA besides the baseline and dispatches at run time.
 macro_rules! dispatch {
@@ -196,6 +197,14 @@ pub fn phi(x: f32) -> f32 {
     }
 }
 
+/// A layer norm's parameters.
+#[derive(Debug, Clone)]
+pub struct LnParams {
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+    pub eps: f32,
+}
+
 /// Layer norm of one row into `out` (biased variance, two passes).
 pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
@@ -305,26 +314,33 @@ dispatch! {
 }
 
 dispatch! {
-    /// `x[r·rs..][..b.len()] += b` for `rows` rows of row stride `rs` (a product's bias, on
-    /// one block of its output).
-    pub fn add_rows(x: &mut [f32], rows: usize, rs: usize, b: &[f32]) {
-        for r in 0..rows {
-            for (v, &bb) in x[r * rs..][..b.len()].iter_mut().zip(b) {
+    /// `x[r, c] += b[c]` on a block of a product's output (its bias).
+    pub fn add_rows(x: BlockMut, b: &[f32]) {
+        let mut x = x;
+        assert!(b.len() >= x.cols(), "a bias of {} for {} columns", b.len(), x.cols());
+        for r in 0..x.rows() {
+            for (v, &bb) in x.row(r).iter_mut().zip(b) {
                 *v += bb;
             }
         }
     }
 }
 
-/// `x[r·rs..][..cols] ← GELU(x + b)` (no `b`: `GELU(x)`) for `rows` rows of row stride `rs`
-/// (the FFN's first product, on one block of its output).
-pub fn bias_gelu_rows(x: &mut [f32], rows: usize, rs: usize, cols: usize, b: Option<&[f32]>) {
+/// `x[r, c] ← GELU(x[r, c] + b[c])` (no `b`: `GELU(x)`) on a block of a product's output (the
+/// FFN's first product).
+pub fn bias_gelu_rows(x: BlockMut, b: Option<&[f32]>) {
+    assert!(
+        b.is_none_or(|b| b.len() >= x.cols()),
+        "a bias of {} for {} columns",
+        b.map_or(0, <[f32]>::len),
+        x.cols()
+    );
     #[cfg(target_arch = "x86_64")]
     if super::isa::isa() >= super::isa::Isa::Avx512 {
-        // SAFETY: `isa()` reported AVX-512; the kernel checks its bounds.
-        return unsafe { bias_gelu_rows_avx512(x, rows, rs, cols, b) };
+        // SAFETY: `isa()` reported AVX-512; the bias covers the block's columns (asserted).
+        return unsafe { bias_gelu_rows_avx512(x, b) };
     }
-    bias_gelu_rows_loops(x, rows, rs, cols, b)
+    bias_gelu_rows_loops(x, b)
 }
 
 /// [`bias_gelu_rows`] with AVX-512 intrinsics: [`gelu`] with erf's polynomials evaluated by
@@ -337,18 +353,9 @@ pub fn bias_gelu_rows(x: &mut [f32], rows: usize, rs: usize, cols: usize, b: Opt
 /// The CPU must have AVX-512 F/VL/DQ, AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-unsafe fn bias_gelu_rows_avx512(
-    x: &mut [f32],
-    rows: usize,
-    rs: usize,
-    cols: usize,
-    b: Option<&[f32]>,
-) {
+unsafe fn bias_gelu_rows_avx512(mut x: BlockMut, b: Option<&[f32]>) {
     use std::arch::x86_64::*;
-    if rows == 0 || cols == 0 {
-        return;
-    }
-    assert!((rows - 1) * rs + cols <= x.len() && b.is_none_or(|b| b.len() >= cols));
+    let cols = x.cols();
     let s = _mm512_set1_ps;
     let erf = |z: __m512| {
         // `clamp` keeps a NaN: `max`/`min` return their second operand when either is NaN.
@@ -383,8 +390,8 @@ unsafe fn bias_gelu_rows_avx512(
         let one = _mm512_or_ps(sign, s(1.0));
         _mm512_mask_blend_ps(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(z2, s(16.0)), ratio, one)
     };
-    for r in 0..rows {
-        let row = x.as_mut_ptr().add(r * rs);
+    for r in 0..x.rows() {
+        let row = x.row(r).as_mut_ptr();
         let mut j = 0;
         while j < cols {
             let lanes = (cols - j).min(16);
@@ -403,17 +410,58 @@ unsafe fn bias_gelu_rows_avx512(
 
 dispatch! {
     /// [`bias_gelu_rows`] as plain loops (compiled for AVX2 and baseline x86-64).
-    fn bias_gelu_rows_loops(x: &mut [f32], rows: usize, rs: usize, cols: usize, b: Option<&[f32]>) {
-        for r in 0..rows {
-            let row = &mut x[r * rs..][..cols];
+    fn bias_gelu_rows_loops(x: BlockMut, b: Option<&[f32]>) {
+        let mut x = x;
+        for r in 0..x.rows() {
+            let row = x.row(r);
             match b {
                 Some(b) => {
-                    for (v, &bb) in row.iter_mut().zip(&b[..cols]) {
+                    for (v, &bb) in row.iter_mut().zip(b) {
                         *v = gelu(*v + bb);
                     }
                 }
                 None => row.iter_mut().for_each(|v| *v = gelu(*v)),
             }
+        }
+    }
+}
+
+/// What a product does to each block of C around computing it, while the block is in L1: the
+/// layers' bias and the FFN's GELU, without a pass of their own over C (and without a
+/// parallel loop of their own). The arithmetic and its order are those of the separate
+/// passes, so the results are the same bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Epilogue<'a> {
+    None,
+    /// `C ← A·B + b` (or `C ← (C + A·B) + b` when accumulating).
+    Bias(&'a [f32]),
+    /// `C ← GELU(A·B + b)`.
+    BiasGelu(&'a [f32]),
+    /// `C ← GELU(A·B)`.
+    Gelu,
+    /// `C ← (C + b) + A·B`: the bias goes into C before the product adds to it.
+    BiasFirst(&'a [f32]),
+}
+
+impl Epilogue<'_> {
+    /// Panics unless a bias covers the product's `n` columns.
+    pub(super) fn check(&self, n: usize) {
+        if let Self::Bias(b) | Self::BiasGelu(b) | Self::BiasFirst(b) = self {
+            assert!(b.len() >= n, "a bias of {} for {n} outputs", b.len());
+        }
+    }
+
+    /// Applies the part that comes before the product (`before`) or after it to the block
+    /// `c` of C, whose first column is column `col0` of the product.
+    pub(super) fn apply(self, before: bool, c: BlockMut, col0: usize) {
+        let cols = c.cols();
+        match (self, before) {
+            (Self::BiasFirst(b), true) | (Self::Bias(b), false) => {
+                add_rows(c, &b[col0..col0 + cols])
+            }
+            (Self::BiasGelu(b), false) => bias_gelu_rows(c, Some(&b[col0..col0 + cols])),
+            (Self::Gelu, false) => bias_gelu_rows(c, None),
+            _ => {}
         }
     }
 }
@@ -544,7 +592,7 @@ mod tests {
             .map(|i| ((i % 7) as f32 - 3.0) * 0.25)
             .collect();
         let mut y = x.clone();
-        bias_gelu_rows(&mut y, 1, x.len(), x.len(), Some(&bias));
+        bias_gelu_rows(BlockMut::new(&mut y, 1, x.len(), x.len()), Some(&bias));
         for ((&a, &bb), &got) in x.iter().zip(&bias).zip(&y) {
             let v = (a + bb) as f64;
             let z = v / std::f64::consts::SQRT_2;
@@ -570,12 +618,12 @@ mod tests {
             );
         }
         let mut far = [-50.0f32, 50.0];
-        bias_gelu_rows(&mut far, 1, 2, 2, Some(&[0.0, 0.0]));
+        bias_gelu_rows(BlockMut::new(&mut far, 1, 2, 2), Some(&[0.0, 0.0]));
         assert_eq!(far, [0.0, 50.0]);
         // Row lengths that are not multiples of 16.
         for len in [1, 15, 17, 33] {
             let mut row = vec![0.5f32; len];
-            bias_gelu_rows(&mut row, 1, len, len, Some(&vec![0.0; len]));
+            bias_gelu_rows(BlockMut::new(&mut row, 1, len, len), Some(&vec![0.0; len]));
             assert!(row.iter().all(|&g| (g - gelu(0.5)).abs() < 1e-7));
         }
     }
@@ -611,7 +659,7 @@ mod tests {
     fn dispatched_kernels_agree_with_scalar() {
         let x: Vec<f32> = (0..100).map(|i| (i as f32 - 50.0) * 0.1).collect();
         let mut y = x.clone();
-        bias_gelu_rows(&mut y, 1, 100, 100, Some(&vec![0.0; 100]));
+        bias_gelu_rows(BlockMut::new(&mut y, 1, 100, 100), Some(&vec![0.0; 100]));
         for (a, b) in x.iter().zip(&y) {
             assert!((gelu(*a) - b).abs() < 1e-6);
         }

@@ -2,18 +2,22 @@
 //! ([`crate::model::Ereformer::forward`], every quirk included), on plain `f32` buffers with
 //! fused kernels, tuned GEMMs and a thread pool of its own.
 //!
-//! * [`gemm`]: the matrix multiplies (`matrixmultiply` or `gemm`, both with run-time CPU
-//!   feature detection) and the linear layers.
+//! The modules, lowest layer first; each uses only those above it in this list:
+//!
+//! * [`isa`]: the instruction-set level the kernels run at (detected once, the tile unit's
+//!   OS permission included; `EREFORMER_CPU_ISA` caps it).
+//! * [`view`]: strided matrix views, [`view::BlockMut`] for the block of an output one task
+//!   writes.
+//! * [`threads`]: the pool the kernels run on (idle workers spin before they park;
+//!   subnormals flushed to zero there) and how a product is cut into tasks.
+//! * [`kernels`]: layer norm, exact GELU, softmax, φ, sigmoid, and the epilogues products
+//!   apply to their blocks (vectorised, dispatched at run time for AVX-512 / AVX2).
 //! * [`amx`]: the linear layers' products on Intel's AMX tile unit, at f32 accuracy (each
 //!   f32 split into three bf16).
-//! * [`kernels`]: layer norm, exact GELU, softmax, φ, sigmoid (vectorised, dispatched at run
-//!   time for AVX-512 / AVX2).
-//! * [`isa`]: the instruction-set level the kernels run at (detected; `EREFORMER_CPU_ISA`
-//!   caps it).
+//! * [`gemm`]: the matrix multiplies (packed micro-kernels, `matrixmultiply` or `gemm` for
+//!   unpacked operands) and the linear layers.
 //! * [`attention`]: window tables and the shifted-window attention kernel.
 //! * [`head`]: the head's convolutions (shifted GEMMs) and bicubic resize (4-tap, separable).
-//! * [`threads`]: the pool the kernels run on (idle workers spin before they park;
-//!   subnormals flushed to zero there).
 //! * [`params`]: the parameters copied out of a loaded burn network.
 //! * [`network`]: [`CpuNetwork`], [`CpuResolution`], [`CpuState`], [`Workspace`].
 
@@ -26,5 +30,6 @@ pub mod kernels;
 pub mod network;
 pub mod params;
 pub mod threads;
+pub mod view;
 
 pub use network::{CpuNetwork, CpuResolution, CpuState, CpuTrace, Workspace};

@@ -6,14 +6,15 @@ use std::time::Instant;
 
 use super::threads;
 
-use super::attention::{window_attention, CpuWindows, LnParams};
-use super::gemm::{gemm_serial, Epilogue, Mat};
+use super::attention::{window_attention, CpuWindows};
+use super::gemm::gemm_serial;
 use super::head::{conv3x3_tiled, relu_project_sigmoid, resize_cols, resize_rows, Taps};
 use super::kernels::{
     add_assign_parallel, add_rows, gate_update_row, layer_norm_parallel, layer_norm_row,
-    phi_inplace,
+    phi_inplace, Epilogue, LnParams,
 };
 use super::params::{Block, Ffn, GrvitParams, Params};
+use super::view::{BlockMut, Mat};
 use crate::model::ereformer::{Ereformer, Stage};
 use crate::model::grid::{scale_grids, Grid};
 use crate::model::interpolate::bicubic_matrix;
@@ -811,7 +812,8 @@ impl CpuNetwork {
             }
             let out0 = buf(&mut ws.conv0, h0 * wp0 * mid);
             conv3x3_tiled(pad0, h0, wp0, conv0, out0, 8, |tile| {
-                add_rows(tile, tile.len() / mid, mid, &conv0.bias)
+                let rows = tile.len() / mid;
+                add_rows(BlockMut::new(tile, rows, mid, mid), &conv0.bias)
             });
             if recording {
                 for ch in 0..mid {
@@ -931,7 +933,7 @@ fn window_block_fused(
         "{batch}×{n} tokens of {c} in {}",
         x.len()
     );
-    let xptr = super::gemm::SendPtr(x.as_mut_ptr());
+    let xptr = super::threads::SharedMut::new(x);
     let task = |gi: usize| {
         let (w0, w1) = (gi * group, ((gi + 1) * group).min(total));
         let rows = (w1 - w0) * m;
@@ -940,8 +942,7 @@ fn window_block_fused(
             // SAFETY: every token has exactly one slot, so the tasks' token rows are disjoint;
             // this task alone reads and then writes the rows of its slots' tokens (inside `x`,
             // asserted above).
-            let x_row =
-                |r: usize| unsafe { std::slice::from_raw_parts_mut(xptr.get().add(r * c), c) };
+            let x_row = |r: usize| unsafe { std::slice::from_raw_parts_mut(xptr.at(r * c), c) };
             let gather_norm = |src: Option<&[f32]>, ln: &LnParams, out: &mut Vec<f32>| {
                 out.resize(rows * c, 0.0);
                 for (i, row) in out.chunks_mut(c).enumerate() {

@@ -7,8 +7,9 @@ use burn::nn::conv::Conv2d;
 use burn::nn::{LayerNorm, Linear as BurnLinear};
 use burn::tensor::Tensor;
 
-use super::attention::{expand_bias, LnParams};
+use super::attention::expand_bias;
 use super::gemm::{Linear, PackedB};
+use super::kernels::LnParams;
 use crate::model::attention::RelativePositionBias;
 use crate::model::ereformer::Ereformer;
 use crate::model::ffn::FeedForward;

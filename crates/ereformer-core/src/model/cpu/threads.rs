@@ -75,7 +75,7 @@ pub fn for_each_chunk_mut<T: Send>(
     let chunks = data.len().div_ceil(len);
     let per_task = chunks.div_ceil(8 * current_num_threads()).max(1);
     let total = data.len();
-    let base = SharedMut(data.as_mut_ptr());
+    let base = SharedMut::new(data);
     for_each(chunks.div_ceil(per_task), |task| {
         for index in task * per_task..(chunks.min((task + 1) * per_task)) {
             let start = index * len;
@@ -89,19 +89,25 @@ pub fn for_each_chunk_mut<T: Send>(
     });
 }
 
-/// A pointer to the start of a mutably borrowed slice, shared by the tasks of one loop.
-struct SharedMut<T>(*mut T);
+/// A pointer into a mutably borrowed buffer, shared by the tasks of one loop that each make
+/// references only to their own, disjoint part of it (rows, chunks or tiles), joined before
+/// the buffer is used again.
+pub(super) struct SharedMut<T>(*mut T);
 
-// SAFETY: the tasks only make disjoint sub-slices of it (see `for_each_chunk_mut`), and `T`
-// is `Send`.
+// SAFETY: the tasks only access disjoint parts of the buffer through it (each user states
+// which), and `T` is `Send`, so handing those parts to other threads is sound.
 unsafe impl<T: Send> Sync for SharedMut<T> {}
 
 impl<T> SharedMut<T> {
+    /// The tasks' shared view of `data`; its pointers are valid while `data`'s borrow lasts.
+    pub(super) fn new(data: &mut [T]) -> Self {
+        Self(data.as_mut_ptr())
+    }
+
     /// The element pointer `offset` elements in (a method, so that closures capture `self`
-    /// whole and not its raw pointer field).
-    fn at(&self, offset: usize) -> *mut T {
-        // SAFETY (of the callers): `offset` stays within the borrowed slice.
-        unsafe { self.0.add(offset) }
+    /// whole and not its raw pointer field). Dereferencing it is the caller's to justify.
+    pub(super) fn at(&self, offset: usize) -> *mut T {
+        self.0.wrapping_add(offset)
     }
 }
 
@@ -366,6 +372,38 @@ impl Drop for FlushSubnormals {
                 std::arch::asm!("msr fpcr, {}", in(reg) self.saved);
             }
         }
+    }
+}
+
+/// Runs the tasks of a product cut into `row_blocks` blocks of rows × groups of `units` column
+/// units (a group holds a multiple of `multiple` units): `run(row_block, units of the group)`.
+/// With `threads` and at least 2²¹ flops (`flop`), as many tasks as keep every worker busy
+/// twice over, splitting the columns only when the row blocks are too few; else serially.
+pub(super) fn for_each_task(
+    threads: bool,
+    flop: usize,
+    row_blocks: usize,
+    units: usize,
+    multiple: usize,
+    run: impl Fn(usize, std::ops::Range<usize>) + Sync,
+) {
+    let workers = if threads && flop >= 1 << 21 {
+        current_num_threads()
+    } else {
+        1
+    };
+    let groups = (2 * workers).div_ceil(row_blocks).clamp(1, units);
+    let per_group = units.div_ceil(groups).next_multiple_of(multiple);
+    let groups = units.div_ceil(per_group);
+    let task = |t: usize| {
+        let (rb, g) = (t / groups, t % groups);
+        run(rb, g * per_group..((g + 1) * per_group).min(units));
+    };
+    let tasks = row_blocks * groups;
+    if workers > 1 && tasks > 1 {
+        for_each(tasks, task);
+    } else {
+        (0..tasks).for_each(task);
     }
 }
 
