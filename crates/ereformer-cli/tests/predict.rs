@@ -6,6 +6,7 @@ mod common;
 use std::process::Command;
 
 use common::{golden, max_abs_diff, read_safetensors};
+use ereformer_core::depth::{CLIP_DISTANCE_M, REG_FACTOR};
 use ndarray::{Array4, Array5, ArrayD, Axis};
 use ndarray_npy::{read_npy, write_npy};
 
@@ -87,7 +88,7 @@ fn predict_reproduces_golden_depth_with_state_carried() {
     );
     let m: ArrayD<f32> = read_npy(&metres).unwrap();
     for (y, d) in depth.iter().zip(m.iter()) {
-        let expected = 80.0 * (3.70378f32 * (y - 1.0)).exp();
+        let expected = CLIP_DISTANCE_M * (REG_FACTOR * (y - 1.0)).exp();
         assert!((d - expected).abs() <= 1e-3 * expected, "{d} vs {expected}");
     }
 }

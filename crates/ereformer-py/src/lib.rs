@@ -21,7 +21,7 @@ use pyo3::sync::PyOnceLock;
 use pyo3::types::{PyDict, PyType};
 
 use ereformer_core::binning::{Bin, Binner, BinningConfig, BinningError, BinningMode};
-use ereformer_core::depth::DepthNormalization;
+use ereformer_core::depth::{self, DepthNormalization};
 use ereformer_core::engine::{Engine, EngineError, LoadOptions};
 use ereformer_core::eval::{EmptyMask, EvalConfig, EvalError, Evaluator, Units};
 use ereformer_core::events::{
@@ -793,7 +793,7 @@ fn build_tensor<'py>(
 
 /// The reference metrics of `[N, H, W]` predictions against targets, as `eval --json`.
 #[pyfunction]
-#[pyo3(signature = (pred, target, clip_distance=80.0, reg_factor=3.70378, units="normalized", crop_ymax=None, skip_empty=false, constant_baseline=None))]
+#[pyo3(signature = (pred, target, clip_distance=depth::CLIP_DISTANCE_M, reg_factor=depth::REG_FACTOR, units="normalized", crop_ymax=None, skip_empty=false, constant_baseline=None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     py: Python<'_>,
@@ -850,7 +850,7 @@ fn evaluate(
 
 /// `D = D_max · exp(−α (1 − y))`, elementwise (the core's `DepthNormalization::to_metres`).
 #[pyfunction]
-#[pyo3(signature = (depth, clip_distance=80.0, reg_factor=3.70378))]
+#[pyo3(signature = (depth, clip_distance=depth::CLIP_DISTANCE_M, reg_factor=depth::REG_FACTOR))]
 fn to_metres<'py>(
     py: Python<'py>,
     depth: PyReadonlyArray4<'py, f32>,
@@ -1050,7 +1050,7 @@ impl NativeStream {
 #[pyfunction]
 #[pyo3(signature = (engine, input, output, format=None, units=None, topic=None, bin_us=50_000,
     bin_events=None, representation="frame", swap_colors=false, crop=None, resize=None,
-    clip_distance=80.0, reg_factor=3.70378, start_us=None, end_us=None, reset_gap_us=1_000_000,
+    clip_distance=depth::CLIP_DISTANCE_M, reg_factor=depth::REG_FACTOR, start_us=None, end_us=None, reset_gap_us=1_000_000,
     max_bins=None, preview=false, side_by_side=false, lenient=false, force=false, progress=None,
     sensor_size=None))]
 #[allow(clippy::too_many_arguments)]
@@ -1203,6 +1203,10 @@ fn infer(
 #[pymodule]
 fn _ereformer(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    // As the shortest decimals that give these f32 back (3.70378, not 3.7037799358…).
+    let decimal = |v: f32| v.to_string().parse::<f64>().unwrap_or(f64::from(v));
+    m.add("CLIP_DISTANCE_M", decimal(depth::CLIP_DISTANCE_M))?;
+    m.add("REG_FACTOR", decimal(depth::REG_FACTOR))?;
     m.add_class::<NativeEngine>()?;
     m.add_class::<NativeState>()?;
     m.add_class::<NativeEventReader>()?;

@@ -35,6 +35,13 @@ def test_golden_parity(name, golden):
     assert model.steps_since_reset == 3
 
 
+def test_depth_constants_are_the_references():
+    # The reference evaluation's `clip_distance` and `reg_factor`, as one f32 each in the core.
+    assert ereformer._model.DEFAULT_CLIP_DISTANCE == 80.0
+    assert ereformer._model.DEFAULT_REG_FACTOR == 3.70378
+    assert np.float32(ereformer._ereformer.REG_FACTOR) == np.float32(3.70378)
+
+
 def test_chw_input_gives_1hw_and_metres(golden, tiny_model_path):
     model = ereformer.Model.load(tiny_model_path)
     x = golden["step0.input"][0]
@@ -43,7 +50,8 @@ def test_chw_input_gives_1hw_and_metres(golden, tiny_model_path):
     np.testing.assert_allclose(d, golden["step0.depth"][0], atol=1e-5)
     model.reset()
     m = model.step(x, units="metres")
-    np.testing.assert_allclose(m, 80.0 * np.exp(-3.70378 * (1.0 - d)), rtol=1e-5)
+    clip, alpha = ereformer._model.DEFAULT_CLIP_DISTANCE, ereformer._model.DEFAULT_REG_FACTOR
+    np.testing.assert_allclose(m, clip * np.exp(-alpha * (1.0 - d)), rtol=1e-5)
     np.testing.assert_allclose(ereformer.to_metres(d), m, rtol=1e-6)
 
 

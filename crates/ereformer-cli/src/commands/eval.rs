@@ -38,10 +38,10 @@ pub struct EvalArgs {
     #[arg(long)]
     json: bool,
     /// Clip distance D in metres.
-    #[arg(long, default_value_t = 80.0)]
+    #[arg(long, default_value_t = ereformer_core::depth::CLIP_DISTANCE_M)]
     clip_distance: f32,
     /// Normalisation factor alpha of the log depth.
-    #[arg(long, default_value_t = 3.70378)]
+    #[arg(long, default_value_t = ereformer_core::depth::REG_FACTOR)]
     reg_factor: f32,
     /// Crop each target first, ROW0..ROW1,COL0..COL1 (half-open) or `mvsec`: for predictions
     /// made with `infer --crop`.

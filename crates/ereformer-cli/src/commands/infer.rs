@@ -90,10 +90,10 @@ pub struct InferArgs {
     #[arg(long, value_parser = parse_size)]
     pub resize: Option<(usize, usize)>,
     /// D_max of the depth normalisation, metres.
-    #[arg(long, default_value_t = 80.0)]
+    #[arg(long, default_value_t = ereformer_core::depth::CLIP_DISTANCE_M)]
     pub clip_distance: f32,
     /// α of the depth normalisation (the reference's reg_factor).
-    #[arg(long, default_value_t = 3.70378)]
+    #[arg(long, default_value_t = ereformer_core::depth::REG_FACTOR)]
     pub reg_factor: f32,
     /// Start, from the first event: seconds, or with a unit (`1.5s`, `200ms`, `1500000us`).
     #[arg(long, value_parser = parse_offset)]

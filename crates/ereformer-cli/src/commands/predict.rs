@@ -32,10 +32,10 @@ pub struct PredictArgs {
     #[arg(long, value_enum, default_value_t = PredictUnits::Normalized)]
     pub units: PredictUnits,
     /// D_max of the depth normalisation, metres.
-    #[arg(long, default_value_t = 80.0)]
+    #[arg(long, default_value_t = ereformer_core::depth::CLIP_DISTANCE_M)]
     pub clip_distance: f32,
     /// α of the depth normalisation (the reference's `reg_factor`).
-    #[arg(long, default_value_t = 3.70378)]
+    #[arg(long, default_value_t = ereformer_core::depth::REG_FACTOR)]
     pub reg_factor: f32,
     /// Overwrite an existing output.
     #[arg(long)]

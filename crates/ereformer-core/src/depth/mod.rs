@@ -18,6 +18,11 @@ pub mod image_msg;
 
 use ndarray::{Array2, Array3, ArrayView2};
 
+/// `D`, metres: the reference's `clip_distance`, the depth the normalised log depth maps to 1.
+pub const CLIP_DISTANCE_M: f32 = 80.0;
+/// `α`: the reference's `reg_factor`, the scale of the normalised log depth.
+pub const REG_FACTOR: f32 = 3.70378;
+
 /// Constants of the normalised log depth (spec §5). The defaults are the reference's.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthNormalization {
@@ -32,8 +37,8 @@ pub struct DepthNormalization {
 impl Default for DepthNormalization {
     fn default() -> Self {
         Self {
-            clip_distance: 80.0,
-            reg_factor: 3.70378,
+            clip_distance: CLIP_DISTANCE_M,
+            reg_factor: REG_FACTOR,
             eps: 1e-6,
         }
     }

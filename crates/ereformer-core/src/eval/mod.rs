@@ -56,9 +56,9 @@ pub enum EmptyMask {
 /// Evaluation settings; the defaults are the reference's.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EvalConfig {
-    /// `D`, metres (reference `clip_distance`, 80).
+    /// `D`, metres (reference `clip_distance`, [`crate::depth::CLIP_DISTANCE_M`]).
     pub clip_distance: f32,
-    /// `α` (reference `reg_factor`, 3.70378).
+    /// `α` (reference `reg_factor`, [`crate::depth::REG_FACTOR`]).
     pub reg_factor: f32,
     /// Units of the maps handed to the evaluator.
     pub units: Units,
@@ -78,8 +78,8 @@ pub struct EvalConfig {
 impl Default for EvalConfig {
     fn default() -> Self {
         Self {
-            clip_distance: 80.0,
-            reg_factor: 3.70378,
+            clip_distance: crate::depth::CLIP_DISTANCE_M,
+            reg_factor: crate::depth::REG_FACTOR,
             units: Units::Normalized,
             crop_ymax: None,
             empty_mask: EmptyMask::Nan,

@@ -8,6 +8,8 @@ import numpy.typing as npt
 
 __all__ = [
     "__version__",
+    "CLIP_DISTANCE_M",
+    "REG_FACTOR",
     "NativeEngine",
     "NativeState",
     "NativeEventReader",
@@ -20,6 +22,8 @@ __all__ = [
 ]
 
 __version__: str
+CLIP_DISTANCE_M: float
+REG_FACTOR: float
 
 _F32 = npt.NDArray[np.float32]
 _Events = Tuple[
@@ -129,14 +133,14 @@ def build_tensor(
 def evaluate(
     pred: _F32,
     target: _F32,
-    clip_distance: float = 80.0,
-    reg_factor: float = 3.70378,
+    clip_distance: float = ...,
+    reg_factor: float = ...,
     units: str = "normalized",
     crop_ymax: Optional[int] = None,
     skip_empty: bool = False,
     constant_baseline: Optional[float] = None,
 ) -> str: ...
-def to_metres(depth: _F32, clip_distance: float = 80.0, reg_factor: float = 3.70378) -> _F32: ...
+def to_metres(depth: _F32, clip_distance: float = ..., reg_factor: float = ...) -> _F32: ...
 def infer(
     engine: NativeEngine,
     input: str,
@@ -150,8 +154,8 @@ def infer(
     swap_colors: bool = False,
     crop: Optional[Tuple[int, int, int, int]] = None,
     resize: Optional[Tuple[int, int]] = None,
-    clip_distance: float = 80.0,
-    reg_factor: float = 3.70378,
+    clip_distance: float = ...,
+    reg_factor: float = ...,
     start_us: Optional[int] = None,
     end_us: Optional[int] = None,
     reset_gap_us: int = 1000000,

@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from . import _ereformer
+from ._model import DEFAULT_CLIP_DISTANCE, DEFAULT_REG_FACTOR
 
 __all__ = ["evaluate"]
 
@@ -30,8 +31,8 @@ def _maps(a: npt.ArrayLike, name: str) -> npt.NDArray[np.float32]:
 def evaluate(
     pred: npt.ArrayLike,
     target: npt.ArrayLike,
-    clip_distance: float = 80.0,
-    reg_factor: float = 3.70378,
+    clip_distance: float = DEFAULT_CLIP_DISTANCE,
+    reg_factor: float = DEFAULT_REG_FACTOR,
     units: str = "normalized",
     crop_ymax: Optional[int] = None,
     skip_empty: bool = False,

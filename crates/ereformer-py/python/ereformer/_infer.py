@@ -7,7 +7,7 @@ import os
 from typing import Any, Callable, Dict, Optional, Tuple, Union
 
 from . import _ereformer
-from ._model import Model
+from ._model import DEFAULT_CLIP_DISTANCE, DEFAULT_REG_FACTOR, Model
 from ._stream import Crop, _crop, _size
 
 __all__ = ["infer"]
@@ -33,8 +33,8 @@ def infer(
     swap_colors: bool = False,
     crop: Optional[Crop] = None,
     resize: Optional[Tuple[int, int]] = None,
-    clip_distance: float = 80.0,
-    reg_factor: float = 3.70378,
+    clip_distance: float = DEFAULT_CLIP_DISTANCE,
+    reg_factor: float = DEFAULT_REG_FACTOR,
     start_us: Optional[int] = None,
     end_us: Optional[int] = None,
     reset_gap_us: int = 1_000_000,

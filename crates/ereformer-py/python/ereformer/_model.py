@@ -13,10 +13,10 @@ from . import _ereformer
 
 __all__ = ["Model", "State", "to_metres", "DEFAULT_CLIP_DISTANCE", "DEFAULT_REG_FACTOR"]
 
-#: ``D_max`` of the reference's depth normalisation (metres).
-DEFAULT_CLIP_DISTANCE = 80.0
-#: ``α`` of the reference's depth normalisation (its ``reg_factor``).
-DEFAULT_REG_FACTOR = 3.70378
+#: ``D_max`` of the reference's depth normalisation (metres; the core's ``CLIP_DISTANCE_M``).
+DEFAULT_CLIP_DISTANCE: float = _ereformer.CLIP_DISTANCE_M
+#: ``α`` of the reference's depth normalisation (its ``reg_factor``; the core's ``REG_FACTOR``).
+DEFAULT_REG_FACTOR: float = _ereformer.REG_FACTOR
 
 PathLike = Union[str, "os.PathLike[str]"]
 
