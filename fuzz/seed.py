@@ -94,7 +94,8 @@ class Out:
 
 
 class Cdr:
-    """A CDR reader with the alignment rules of the spec (origin after the 4-byte header)."""
+    """A CDR reader with the alignment rules of docs/formats.md §7.2 (origin after the 4-byte
+    header)."""
 
     def __init__(self, data):
         self.d = data

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Compare the spec-written PyTorch port (ereformer_ref.py) with the reference's golden tensors.
+"""Compare the PyTorch port (ereformer_ref.py) with the reference's golden tensors.
 
 Loads shared/golden/tiny.pth.tar, runs every golden file (48x80: 3 steps, 64x96: 2 steps) with the
 state carried from step to step (reset before step 0), and compares every tensor the golden file
@@ -45,7 +45,7 @@ def run_file(path, ckpt, dtype, verbose):
     ref.load_reference_state_dict(model, ckpt["state_dict"])
     model = model.to(dtype).eval()
 
-    # the stored relative_position_index buffers must equal the spec's formula
+    # the stored relative_position_index buffers must equal the formula of architecture §4.2
     idx = ref._relative_position_index(cfg["window_size"])
     bad_idx = [k for k, v in ckpt["state_dict"].items()
                if k.endswith("relative_position_index") and not torch.equal(v, idx)]

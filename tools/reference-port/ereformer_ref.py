@@ -1,8 +1,9 @@
-"""PyTorch port of the EReFormer reference network, written from shared/specs/architecture.md.
+"""PyTorch port of the EReFormer reference network, written from a description of it (what
+docs/architecture.md now gives), not from the reference's own code.
 
 This is NOT the reference's own code (liuxu0303/EReFormer is not available here). It follows the
-spec literally, including the reference's quirks (spec §17), so that it can stand in for the
-reference when timing:
+description literally, including the reference's quirks (architecture §17), so that it can stand in
+for the reference when timing:
 
 * GRViT attention in the N x N form the reference computes: A = phi(q) phi(k)^T, then A v,
   no normaliser, no scale, no softmax (quirk 2). The associative shortcut is NOT used.
@@ -17,8 +18,8 @@ reference when timing:
 
 Module and parameter names follow the reference, so the reference state dict loads strictly:
 ``E2DepthTransformerRecurrent.transformerrecurrent`` is a ``TransformerRecurrent`` whose keys are
-those of spec Appendix A (``load_reference_state_dict`` accepts keys with or without the
-``transformerrecurrent.`` prefix).
+those of the tiny golden checkpoint (architecture §12) (``load_reference_state_dict`` accepts keys
+with or without the ``transformerrecurrent.`` prefix).
 
 ``TransformerRecurrent.forward(x, prev_states, taps=None) -> (depth, new_states)``;
 ``taps`` (a dict) collects the intermediates under the golden files' names when given.
@@ -44,7 +45,8 @@ def _tap(taps, name, t):
 
 
 # --------------------------------------------------------------------------------------------
-# Window attention (mmseg-style WindowMSA / ShiftWindowMSA, spec §4.2) and its cross version (§9)
+# Window attention (mmseg-style WindowMSA / ShiftWindowMSA, architecture §4.2) and its cross
+# version (architecture §9)
 # --------------------------------------------------------------------------------------------
 
 def _double_step_seq(step1, len1, step2, len2):
@@ -74,7 +76,7 @@ def window_reverse(windows, H, W, ws):
 
 
 def shift_attn_mask(H_pad, W_pad, ws, s, device, dtype):
-    """-100 / 0 mask of the shifted windows, built on the padded grid (spec §4.2)."""
+    """-100 / 0 mask of the shifted windows, built on the padded grid (architecture §4.2)."""
     img_mask = torch.zeros((1, H_pad, W_pad, 1), device=device)
     slices = (slice(0, -ws), slice(-ws, -s), slice(-s, None))
     cnt = 0
@@ -237,7 +239,7 @@ class SwinBlock(nn.Module):
 
 
 class CrossSwinBlock(nn.Module):
-    """CASC (spec §9): query from the decoder, key/value from the GRViT output."""
+    """CASC (architecture §9): query from the decoder, key/value from the GRViT output."""
 
     def __init__(self, dim, num_heads, ffn_hidden, window_size=7, shift=False):
         super().__init__()
@@ -255,7 +257,7 @@ class CrossSwinBlock(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# Encoder (mmseg SwinTransformer, spec §4)
+# Encoder (mmseg SwinTransformer, architecture §4)
 # --------------------------------------------------------------------------------------------
 
 class PatchEmbed(nn.Module):
@@ -343,7 +345,7 @@ class SwinTransformer(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# GRViT (spec §6)
+# GRViT (architecture §6)
 # --------------------------------------------------------------------------------------------
 
 class Mlp(nn.Module):
@@ -396,7 +398,7 @@ class GRViT(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# Decoder pieces (spec §7, §8) and the whole network (§3, §10)
+# Decoder pieces (architecture §7, §8) and the whole network (architecture §3, §10)
 # --------------------------------------------------------------------------------------------
 
 class PatchSplitting(nn.Module):
@@ -462,7 +464,8 @@ class TransformerRecurrent(nn.Module):
             math.ceil(H / 4) == ih // 4 and math.ceil(W / 4) == iw // 4
         if not ok:
             raise ValueError(f"the reference cannot run input {H}x{W} with img_size {ih}x{iw} "
-                             "(spec §11: img_size multiple of 16, >= 32, ceil(H/4) = img_h/4)")
+                             "(architecture §11.1: img_size multiple of 16, >= 32, "
+                             "ceil(H/4) = img_h/4)")
 
     def resized_pos_embed(self, i, hw):
         pe = getattr(self, f"pos_embed_{i}")
@@ -554,7 +557,7 @@ class E2DepthTransformerRecurrent(nn.Module):
 # --------------------------------------------------------------------------------------------
 
 def build_from_config(model_cfg, img_size=None):
-    """model_cfg = checkpoint['config']['model'] (spec §1)."""
+    """model_cfg = checkpoint['config']['model'] (architecture §1)."""
     return TransformerRecurrent(
         embed_dim=model_cfg["embed_dim"], depth=model_cfg["depth"], num_heads=model_cfg["num_heads"],
         window_size=model_cfg.get("window_size", 7),

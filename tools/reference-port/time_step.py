@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Time one recurrent step of the spec-written PyTorch port of the EReFormer reference.
+"""Time one recurrent step of the PyTorch port of the EReFormer reference (tools/reference-port).
 
 Random weights, eval mode, torch.no_grad(), fp32, batch 1, a fresh torch.rand input every step,
 the recurrent state carried across all steps (reset once before the first warm-up step).

@@ -1,6 +1,6 @@
-//! Binning invariants on random streams (spec `event-representations.md` §2): every event is
-//! accounted for exactly once, bins are consecutive, duration and stamp bins hold only events
-//! inside `[start, end)`, and no input makes the binner panic.
+//! Binning invariants on random streams (representations §2): every event is accounted for exactly
+//! once, bins are consecutive, duration and stamp bins hold only events inside `[start, end)`, and
+//! no input makes the binner panic.
 
 use ereformer_core::binning::{Binner, BinningConfig, BinningMode};
 use ereformer_core::events::Event;

@@ -1,6 +1,6 @@
-//! Every fixture of `shared/fixtures/` against `EXPECTED.json` (spec `event-formats.md` §5),
-//! driven by the JSON: counts, sums, sha256, first/last times, triggers, and the outcomes of
-//! damaged files. Each file is read twice: seekable (summary / scan) and as a pure stream.
+//! Every fixture of `shared/fixtures/` against `EXPECTED.json` (formats §10), driven by the JSON:
+//! counts, sums, sha256, first/last times, triggers, and the outcomes of damaged files. Each file
+//! is read twice: seekable (summary / scan) and as a pure stream.
 
 mod common;
 

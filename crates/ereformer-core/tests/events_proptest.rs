@@ -147,7 +147,7 @@ proptest! {
     }
 }
 
-/// Mutations aimed at record and chunk length fields (hostile lengths, spec §1.4).
+/// Mutations aimed at record and chunk length fields (hostile lengths, formats §6.4).
 #[test]
 fn hostile_lengths_in_every_record_are_errors_not_allocations() {
     for name in [

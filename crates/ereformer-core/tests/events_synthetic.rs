@@ -9,7 +9,7 @@ use std::path::Path;
 
 use ereformer_core::events::{EventReader, ReaderOptions};
 
-/// A CDR EventPacket (spec §2.3 layout, frame_id "cam").
+/// A CDR EventPacket (formats §7.3 layout, frame_id "cam").
 fn packet(stamp_s: i32, payload: &[u8]) -> Vec<u8> {
     let mut d = vec![0u8, 1, 0, 0];
     d.extend(stamp_s.to_le_bytes());

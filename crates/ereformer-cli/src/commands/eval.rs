@@ -1,7 +1,6 @@
-//! `ereformer eval`: the reference's depth metrics (`shared/specs/evaluation.md`) for a
-//! prediction against ground truth, given as two `.npy` folders (paired by name, else by
-//! sorted order) or as two MCAP files with depth `sensor_msgs/Image` topics (paired by the
-//! nearest header stamp).
+//! `ereformer eval`: the reference's depth metrics (`docs/evaluation.md`) for a prediction against
+//! ground truth, given as two `.npy` folders (paired by name, else by sorted order) or as two MCAP
+//! files with depth `sensor_msgs/Image` topics (paired by the nearest header stamp).
 
 use std::path::{Path, PathBuf};
 

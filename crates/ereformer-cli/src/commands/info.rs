@@ -1,6 +1,5 @@
-//! `ereformer info FILE [--topic T] [--json]`: what a recording holds (spec
-//! `event-formats.md` §5). The facts come from `ereformer_core::events::file_info`; this file
-//! only formats them.
+//! `ereformer info FILE [--topic T] [--json]`: what a recording holds (`docs/formats.md` §10). The
+//! facts come from `ereformer_core::events::file_info`; this file only formats them.
 
 use std::path::PathBuf;
 

@@ -1,4 +1,4 @@
-//! One time window of events (spec `event-representations.md` §2 rule 5).
+//! One time window of events (representations §2.1, rule 5).
 
 use crate::events::Event;
 

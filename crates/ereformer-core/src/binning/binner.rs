@@ -1,5 +1,5 @@
-//! The streaming binner (spec `event-representations.md` §2: common rules 1–5 and the three
-//! modes).
+//! The streaming binner (representations §2.1: the common rules 1–5; representations §2.2: the
+//! three modes).
 
 use super::bin::Bin;
 use super::config::{BinningConfig, BinningMode};

@@ -1,4 +1,4 @@
-//! Binning configuration (spec `event-representations.md` §2 "Modes").
+//! Binning configuration (representations §2.2).
 
 /// How windows are cut.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -34,7 +34,7 @@ pub struct BinningConfig {
 }
 
 impl BinningConfig {
-    /// Defaults of §2 for a sensor size.
+    /// Defaults of representations §2.1 for a sensor size.
     pub fn new(mode: BinningMode, sensor: (u32, u32)) -> Self {
         Self {
             mode,

@@ -1,6 +1,6 @@
 //! `sensor_msgs/Image`, the message depth maps travel in: ROS 2 CDR encoding for the writer,
-//! CDR and ROS 1 decoding for ground truth (`shared/specs/event-formats.md` §2.1, §2.2).
-//! Depth follows REP 118: `32FC1` metres or `16UC1` millimetres with 0 = no depth.
+//! CDR and ROS 1 decoding for ground truth (formats §7.1, §7.2). Depth follows REP 118: `32FC1`
+//! metres or `16UC1` millimetres with 0 = no depth.
 //!
 //! Encoding uses the field writers of [`crate::events::cdr`] and [`crate::events::ros1`];
 //! decoding keeps its own small cursor, whose errors name image fields.

@@ -1,7 +1,7 @@
-//! Depth conventions shared by everything downstream of the network: the conversion between
-//! metric depth and the network's normalised log depth (`shared/specs/event-representations.md`
-//! §5, reference `DENSE_Data.prepare_depth` and `evaluation.py`), the [`DepthFrame`] handed to
-//! the writers, and the `sensor_msgs/Image` layout depth travels in ([`image_msg`]).
+//! Depth conventions shared by everything downstream of the network: the conversion between metric
+//! depth and the network's normalised log depth (`docs/representations.md` §5, reference
+//! `DENSE_Data.prepare_depth` and `evaluation.py`), the [`DepthFrame`] handed to the writers, and
+//! the `sensor_msgs/Image` layout depth travels in ([`image_msg`]).
 //!
 //! It sits apart from [`crate::eval`] and [`crate::output`] so that the engine, the writers and
 //! the evaluation all convert depth the same way without knowing each other.
@@ -18,7 +18,7 @@ pub mod image_msg;
 
 use ndarray::{Array2, Array3, ArrayView2};
 
-/// Constants of the normalised log depth (spec §5). The defaults are the reference's.
+/// Constants of the normalised log depth (representations §5). The defaults are the reference's.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthNormalization {
     /// `D`, metres: depth at or beyond this maps to 1.0.
@@ -245,7 +245,7 @@ mod tests {
 
     #[test]
     fn zero_maps_above_the_f64_threshold() {
-        // The reference quirk of evaluation.md §2: n = 0 is a valid target.
+        // The reference quirk of evaluation §2: n = 0 is a valid target.
         let norm = DepthNormalization::default();
         assert!(norm.min_depth_m() as f64 > norm.min_depth_threshold_m());
         assert!((norm.min_depth_m() - 1.97042).abs() < 1e-5);

@@ -1,5 +1,6 @@
 //! The stateful stepper: load a network once, then one `step` per time bin with the four
-//! GRViT states carried (spec §6: the state is reset once and carried through a recording).
+//! GRViT states carried (architecture §6.3: the state is reset once and carried through a
+//! recording).
 
 use std::path::Path;
 

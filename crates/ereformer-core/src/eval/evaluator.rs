@@ -1,5 +1,5 @@
-//! The accumulator: per-frame conversion and masks (`evaluation.md` §2), equal-weight average
-//! over frames (§4).
+//! The accumulator: per-frame conversion and masks (evaluation §2), equal-weight average over
+//! frames (evaluation §4).
 
 use ndarray::{s, Array2, ArrayView2};
 
@@ -149,7 +149,7 @@ impl Evaluator {
             } else {
                 p_m
             };
-            // Strict on both sides; NaN fails both comparisons and so drops out (§2).
+            // Strict on both sides; NaN fails both comparisons and so drops out (evaluation §2).
             if (t_m as f64) > min_threshold && t_m < max_depth {
                 t_all.push(t_m);
                 p_all.push(p_m);

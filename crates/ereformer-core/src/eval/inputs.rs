@@ -1,5 +1,5 @@
 //! Where evaluation data comes from: folders of `.npy` maps as the reference's `test.py` writes
-//! them (`evaluation.md` §1), or MCAP files with a depth `sensor_msgs/Image` topic (MVSEC's
+//! them (evaluation §1), or MCAP files with a depth `sensor_msgs/Image` topic (MVSEC's
 //! `/davis/left/depth_image_raw` layout, or what [`crate::output`] writes), paired by stamp.
 //!
 //! MCAP files are streamed twice, never held whole: once for the stamps, once in lock-step
@@ -429,7 +429,7 @@ impl MeanDepthAccumulator {
     pub fn add(&mut self, metres: impl Iterator<Item = f32>, norm: &DepthNormalization) {
         for d in metres {
             let n = norm.to_normalized(d);
-            // The evaluator's mask for normalised targets: not NaN and below 1 (spec §2).
+            // The evaluator's mask for normalised targets: not NaN and below 1 (evaluation §2).
             if n < 1.0 {
                 self.sum += n as f64;
                 self.pixels += 1;

@@ -1,10 +1,10 @@
-//! Metric names and per-frame formulas (`evaluation.md` §3, §4).
+//! Metric names and per-frame formulas (evaluation §3, §4).
 
 use std::fmt;
 
 use serde::ser::{Serialize, SerializeMap, Serializer};
 
-/// The cut-off groups of §3, metres (strict `target < c`).
+/// The cut-off groups of evaluation §3, metres (strict `target < c`).
 pub const CUTOFFS_M: [f32; 3] = [10.0, 20.0, 30.0];
 
 /// `eps` of `add_to_metrics` (not the loader's 1e-6).
@@ -80,8 +80,8 @@ impl GroupMetrics {
         self.0[m as usize]
     }
 
-    /// §3 on the valid pixels of one mask: `t`, `p` in metres. Empty input gives NaN everywhere,
-    /// as numpy's mean of an empty array does.
+    /// Evaluation §3 on the valid pixels of one mask: `t`, `p` in metres. Empty input gives NaN
+    /// everywhere, as numpy's mean of an empty array does.
     pub fn of_pixels(t: &[f32], p: &[f32]) -> GroupMetrics {
         debug_assert_eq!(t.len(), p.len());
         if t.is_empty() {

@@ -1,10 +1,11 @@
-//! The reference's depth metrics, exactly (`shared/specs/evaluation.md`; reference
-//! `liuxu0303/EReFormer` `evaluation.py` at 22a6e1b).
+//! The reference's depth metrics, exactly (`docs/evaluation.md`, cited as "evaluation §N";
+//! reference `liuxu0303/EReFormer` `evaluation.py` at 22a6e1b).
 //!
-//! Depth is converted to metres per pixel in f32, as the reference does (§2), and everything
-//! after that is reduced in f64: the spec shows this meets 1e-6 relative against the reference's
-//! all-f32 numbers while being independent of summation order. Frames are averaged with equal
-//! weight (§4), and an empty mask makes its group NaN unless [`EmptyMask::Skip`] is chosen.
+//! Depth is converted to metres per pixel in f32, as the reference does (evaluation §2), and
+//! everything after that is reduced in f64: on the golden data this meets 1e-6 relative against
+//! the reference's all-f32 numbers (evaluation §4) while being independent of summation order.
+//! Frames are averaged with equal weight (evaluation §4), and an empty mask makes its group NaN
+//! unless [`EmptyMask::Skip`] is chosen.
 //!
 //! ```
 //! use ereformer_core::eval::{EvalConfig, Evaluator};
@@ -46,7 +47,7 @@ pub enum Units {
 /// What a frame with no pixels in a group's mask contributes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum EmptyMask {
-    /// The reference: NaN, which makes the group's average NaN (spec §4).
+    /// The reference: NaN, which makes the group's average NaN (evaluation §4).
     #[default]
     Nan,
     /// Leave the frame out of that group's average (not reference-compatible).

@@ -1,4 +1,4 @@
-//! ROS 2 plain CDR reader and writer (spec `event-formats.md` §2.2).
+//! ROS 2 plain CDR reader and writer (formats §7.2).
 //!
 //! Little-endian XCDR1 only: the 4-byte encapsulation header must be `00 01`. Every primitive
 //! of size n is aligned to n bytes measured from the first byte after that header (the origin).
@@ -56,7 +56,7 @@ impl<'a> CdrReader<'a> {
         align: usize,
         field: &'static str,
     ) -> Result<&'a [u8], DecodeError> {
-        // Alignment padding is measured from the origin (spec §2.2).
+        // Alignment padding is measured from the origin (formats §7.2).
         let start = self.pos.next_multiple_of(align);
         let end = start.checked_add(n).filter(|&e| e <= self.buf.len());
         match end {

@@ -1,4 +1,4 @@
-//! The one error type of the events layer (spec `event-formats.md` §1.4, §1.5, §2, §3).
+//! The one error type of the events layer (formats §6.4, §6.5, §7, §8).
 //!
 //! Every variant carries where it happened (file, offset, topic) and the numbers involved, so a
 //! user can find the offending record with a hex dump. [`EventsError::kind`] gives a stable
@@ -6,13 +6,13 @@
 
 use std::path::PathBuf;
 
-/// Supported message types, as listed in errors (spec §1.5).
+/// Supported message types, as listed in errors (formats §6.5).
 pub const SUPPORTED_TYPES: &str =
     "event_camera_msgs/EventPacket (event_camera_msgs/msg/EventPacket), \
 event_array_msgs/EventArray (event_array_msgs/msg/EventArray), dvs_msgs/EventArray \
 (dvs_msgs/msg/EventArray), prophesee_event_msgs/EventArray (prophesee_event_msgs/msg/EventArray)";
 
-/// Supported payload encodings of `EventPacket.encoding` (spec §2.3).
+/// Supported payload encodings of `EventPacket.encoding` (formats §7.3).
 pub const SUPPORTED_ENCODINGS: &str = "evt3, libcaer_cmp, libcaer, mono, trigger";
 
 /// The recording formats [`crate::events::open_recording`] detects, as listed in errors.
@@ -27,7 +27,7 @@ pub const MAX_SENSOR_SIDE: u32 = 8192;
 /// The most pixels a sensor may have (4096 x 4096): a frame of f32 per channel is 64 MiB.
 pub const MAX_SENSOR_PIXELS: u64 = 1 << 24;
 
-/// Supported channel message encodings (spec §1.5).
+/// Supported channel message encodings (formats §6.5).
 pub const SUPPORTED_MESSAGE_ENCODINGS: &str = "cdr, ros1";
 
 #[derive(Debug, thiserror::Error)]

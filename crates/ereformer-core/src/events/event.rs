@@ -1,4 +1,4 @@
-//! Decoded events and triggers (spec `event-formats.md` §4, `event-representations.md` §1).
+//! Decoded events and triggers (formats §9, representations §1).
 
 /// The most CD events (and, apart, the most triggers) one batch of any reader holds: batches
 /// are cut at this size even inside one message, AEDAT4 packet or HDF5 chunk, so a unit that
@@ -9,7 +9,7 @@ pub const MAX_BATCH_EVENTS: usize = 1 << 16;
 
 /// One change-detection (CD) event.
 ///
-/// `t` is in microseconds in the convention of spec §4 (EVT3: sensor time with wraps; libcaer,
+/// `t` is in microseconds in the convention of formats §9 (EVT3: sensor time with wraps; libcaer,
 /// libcaer_cmp, mono: ROS time from `time_base`; dvs/prophesee arrays: `ts`). `x` is the column
 /// and `y` the row, 0-based from the top-left; `p` is 1 for ON (brighter) and 0 for OFF.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -30,7 +30,7 @@ pub struct Trigger {
 }
 
 /// What a payload decoder writes into: the CD events and triggers of one message, and the CD
-/// events it discarded for lying outside the sensor (spec §3.1 "Bounds").
+/// events it discarded for lying outside the sensor (formats §8.1, *Bounds*).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct EventSink {
     pub events: Vec<Event>,

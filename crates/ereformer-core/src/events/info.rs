@@ -1,4 +1,4 @@
-//! What `ereformer info` reports about a recording (spec `event-formats.md` §5).
+//! What `ereformer info` reports about a recording (formats §10).
 //!
 //! The computation lives here so the CLI and the Python binding share it; they only format the
 //! serde-serialisable [`FileInfo`].

@@ -1,16 +1,16 @@
-//! Streaming MCAP container reader (spec `event-formats.md` §1).
+//! Streaming MCAP container reader (`docs/formats.md` §6, cited as "formats §N").
 //!
-//! Records are parsed by the `mcap` crate (`mcap::parse_record`, the sans-io `SummaryReader`);
-//! only the 9-byte record framing is walked here (top level and inside chunks), because the
-//! crate's linear readers cannot do three things the spec needs (§1.4): report the
-//! file offset of the record that failed, tell a cut-off file (warning, keep what was read) from
-//! a corrupt record length in a complete file (error), and check a hostile length against the
-//! bytes actually left before reading. Chunks are decompressed here with the same `zstd`/`lz4`
-//! crates the `mcap` crate uses, into a buffer that grows with the data actually produced and
-//! never past the declared (and capped) `uncompressed_size`: the crate's chunk reader would
-//! reserve whatever an inner record length claims, which a hostile file controls, and it parses
-//! every opcode (its Attachment parser panics on a crafted body). The CRC is checked before any
-//! record of the chunk is yielded (a stored CRC of 0 means none).
+//! Records are parsed by the `mcap` crate (`mcap::parse_record`, the sans-io `SummaryReader`); only
+//! the 9-byte record framing is walked here (top level and inside chunks), because the crate's
+//! linear readers cannot do three things formats §6.4 asks for: report the file offset of the
+//! record that failed, tell a cut-off file (warning, keep what was read) from a corrupt record
+//! length in a complete file (error), and check a hostile length against the bytes actually left
+//! before reading. Chunks are decompressed here with the same `zstd`/`lz4` crates the `mcap` crate
+//! uses, into a buffer that grows with the data actually produced and never past the declared (and
+//! capped) `uncompressed_size`: the crate's chunk reader would reserve whatever an inner record
+//! length claims, which a hostile file controls, and it parses every opcode (its Attachment parser
+//! panics on a crafted body). The CRC is checked before any record of the chunk is yielded (a
+//! stored CRC of 0 means none).
 //!
 //! Memory: one record body (the largest record read so far) plus one decompressed chunk and its
 //! records, whatever the file length. [`McapReader::buffered_bytes`] reports it.
@@ -33,7 +33,7 @@ const FOOTER_RECORD_LEN: u64 = 9 + 20;
 pub struct McapOptions {
     /// Skip (and count) chunks that fail their CRC or cannot be decompressed instead of failing.
     pub lenient: bool,
-    /// Largest `uncompressed_size` a chunk may declare (spec §1.2: never allocate it blindly).
+    /// Largest `uncompressed_size` a chunk may declare (formats §6.2: never allocate it blindly).
     pub max_chunk_bytes: u64,
     /// Largest record accepted when the file length is unknown (a stream).
     pub max_record_bytes: u64,
@@ -118,7 +118,7 @@ impl std::fmt::Display for Warning {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct FileEnd {
     pub file_len: Option<u64>,
-    /// Whether the file ends with the magic (complete file, spec §1.4).
+    /// Whether the file ends with the magic (complete file, formats §6.4).
     pub ends_with_magic: bool,
     /// `Footer.summary_start` (0 = no summary).
     pub summary_start: u64,
@@ -376,7 +376,7 @@ impl McapDecoder {
         let length = u64::from_le_bytes(len_bytes);
         let body_start = offset + PREFIX_LEN;
 
-        // Spec §1.4: check the length against what is left before buffering or allocating.
+        // Formats §6.4: check the length against what is left before buffering or allocating.
         if let Some(file_len) = self.end.file_len {
             let left_in_file = file_len.saturating_sub(body_start);
             if self.end.ends_with_magic {
@@ -573,7 +573,7 @@ enum Step {
 }
 
 /// Streams the Schema, Channel and Message records of an MCAP file front to back, through
-/// chunks, using only the data section (the summary is an optimisation, spec §1.3): a
+/// chunks, using only the data section (the summary is an optimisation, formats §6.3): a
 /// [`McapDecoder`] fed from any `Read`.
 pub struct McapReader<R> {
     src: R,
@@ -742,7 +742,7 @@ fn parse_data_record(opcode: u8, body: &[u8], offset: u64) -> Result<Option<Mcap
 /// Walks the records of a verified, decompressed chunk and queues its Schema, Channel and
 /// Message records. The framing is walked here rather than with the crate's `ChunkReader`,
 /// which parses every opcode it meets: its Attachment parser panics on a crafted body (see the
-/// test below), and a chunk may only hold Schema, Channel and Message records (spec §1.2), so
+/// test below), and a chunk may only hold Schema, Channel and Message records (formats §6.2), so
 /// only those reach `mcap::parse_record`.
 fn queue_chunk_records(
     records: &[u8],
@@ -932,7 +932,7 @@ mod tests {
     #[test]
     fn records_other_than_schema_channel_message_inside_a_chunk_are_not_parsed() {
         // A 32-byte Attachment body whose header fills it: the crate's attachment parser would
-        // slice past its CRC field. Chunks hold only Schema/Channel/Message (spec §1.2).
+        // slice past its CRC field. Chunks hold only Schema/Channel/Message (formats §6.2).
         let mut att = Vec::new();
         att.extend(0u64.to_le_bytes());
         att.extend(0u64.to_le_bytes());

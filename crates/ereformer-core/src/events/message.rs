@@ -1,4 +1,4 @@
-//! Event message types and their fields (spec `event-formats.md` §1.5, §2.3, §2.4).
+//! Event message types and their fields (formats §6.5, §7.3, §7.4).
 //!
 //! Types are recognised by schema name only, whatever the schema encoding, in both the
 //! `pkg/Type` and `pkg/msg/Type` spellings; schema text is never parsed.
@@ -12,9 +12,10 @@ use super::ros1::Ros1Reader;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MessageKind {
     /// `event_camera_msgs/EventPacket` and the legacy `event_array_msgs/EventArray`: an encoded
-    /// payload (§2.3).
+    /// payload (formats §7.3).
     EventPacket,
-    /// `dvs_msgs/EventArray` and `prophesee_event_msgs/EventArray`: an array of events (§2.4).
+    /// `dvs_msgs/EventArray` and `prophesee_event_msgs/EventArray`: an array of events
+    /// (formats §7.4).
     EventArray,
 }
 
@@ -38,7 +39,7 @@ impl MessageKind {
     }
 }
 
-/// Channel message encodings (§1.5).
+/// Channel message encodings (formats §6.5).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Serialization {
     Cdr,
@@ -177,7 +178,7 @@ fn event_packet<'a>(r: &mut impl FieldReader<'a>) -> Result<EventPacket<'a>, Dec
     })
 }
 
-/// Parses an EventPacket (§2.3) in either serialization.
+/// Parses an EventPacket (formats §7.3) in either serialization.
 pub fn parse_event_packet(data: &[u8], ser: Serialization) -> Result<EventPacket<'_>, DecodeError> {
     match ser {
         Serialization::Cdr => event_packet(&mut CdrReader::new(data)?),
@@ -198,12 +199,12 @@ fn array_header<'a>(r: &mut impl FieldReader<'a>) -> Result<EventArrayHeader<'a>
 
 #[inline(always)]
 fn event_time_us(sec: i64, nsec: u32) -> i64 {
-    // §2.4: ts.sec * 10^6 + floor(ts.nsec / 1000).
+    // Formats §7.4: ts.sec * 10^6 + floor(ts.nsec / 1000).
     sec * 1_000_000 + (nsec / 1000) as i64
 }
 
-/// Parses a dvs_msgs / prophesee_event_msgs EventArray (§2.4), pushing its events into `sink`
-/// (out-of-sensor events are counted in `sink.dropped`).
+/// Parses a dvs_msgs / prophesee_event_msgs EventArray (formats §7.4), pushing its events into
+/// `sink` (out-of-sensor events are counted in `sink.dropped`).
 pub fn parse_event_array<'a>(
     data: &'a [u8],
     ser: Serialization,
@@ -321,8 +322,8 @@ mod tests {
     #[test]
     fn cdr_event_packet_fields_follow_the_alignment_rule() {
         // Offsets from the origin: frame_id "camera" (L=7) ends at 19, so height is padded to
-        // 20, width at 24, seq padded to 32, time_base at 40. (The spec's worked example says
-        // 16/20/24/32, which does not follow its own rule; the fixtures follow the rule.)
+        // 20, width at 24, seq padded to 32, time_base at 40 (the example of formats §7.3; the
+        // fixtures follow the rule too).
         let mut o = Vec::new();
         let pad = |o: &mut Vec<u8>, n: usize| {
             while !o.len().is_multiple_of(n) {

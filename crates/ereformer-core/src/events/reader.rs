@@ -1,5 +1,5 @@
 //! [`EventReader`]: the events of one topic of an MCAP recording, message by message
-//! (spec `event-formats.md` §1–§4).
+//! (formats §6–§9).
 
 use std::collections::HashMap;
 use std::io::{Read, Seek};

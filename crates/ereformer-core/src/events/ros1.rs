@@ -1,5 +1,4 @@
-//! ROS 1 serialization reader and writer (spec `event-formats.md` §2.1): little-endian, no
-//! alignment.
+//! ROS 1 serialization reader and writer (formats §7.1): little-endian, no alignment.
 
 use super::error::DecodeError;
 

@@ -1,5 +1,5 @@
-//! One event topic: its type, serialization and decoder state (spec `event-formats.md` §1.5,
-//! §3 "Decoder state lives per topic"), and topic selection.
+//! One event topic: its type, serialization and decoder state (formats §6.5; formats §8: decoder
+//! state lives per topic), and topic selection.
 
 use std::path::{Path, PathBuf};
 
@@ -39,8 +39,8 @@ fn describe(cands: &[&TopicCandidate]) -> String {
         .join(", ")
 }
 
-/// Picks the topic to read: the named one, or the only event topic (spec: otherwise an error
-/// listing the candidates with their types and message counts).
+/// Picks the topic to read: the named one, or the only event topic (formats §6.5: otherwise an
+/// error listing the candidates with their types and message counts).
 pub fn select_topic(
     file: &Path,
     candidates: &[TopicCandidate],

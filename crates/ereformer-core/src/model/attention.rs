@@ -1,6 +1,6 @@
 //! Window multi-head attention with relative position bias: the self-attention of Swin blocks
 //! (`attn.w_msa.qkv`) and the cross-attention of CASC blocks (`attn.w_msa.q` / `kv`)
-//! (spec §4.2, §9).
+//! (architecture §4.2, §9).
 
 use burn::module::{Module, Param};
 use burn::nn::Linear;
@@ -123,7 +123,7 @@ impl WindowSelfAttention {
 }
 
 /// CASC's cross-attention (`attn.w_msa` with `q` and `kv`): queries from the decoder, keys
-/// and values from the GRViT output, both windowed and shifted alike (spec §9).
+/// and values from the GRViT output, both windowed and shifted alike (architecture §9).
 #[derive(Module, Debug)]
 pub struct WindowCrossAttention {
     pub q: Linear,

@@ -1,5 +1,5 @@
 //! Cross-attention skip connection (`CrossSwinBlock`, the `decoder{2,3,4}_query{0,1}`
-//! modules; spec §9): decoder queries attend to the GRViT output in shifted windows.
+//! modules; architecture §9): decoder queries attend to the GRViT output in shifted windows.
 
 use burn::module::Module;
 use burn::nn::LayerNorm;

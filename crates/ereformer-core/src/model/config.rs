@@ -1,4 +1,4 @@
-//! Hyper-parameters of the network (spec §1) and how they are found for a checkpoint.
+//! Hyper-parameters of the network (architecture §1) and how they are found for a checkpoint.
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -6,7 +6,8 @@ use serde_json::Value;
 use crate::weights::{Checkpoint, WeightsError};
 
 /// The network's hyper-parameters. Stage widths derive from `embed_dim` (`C_i = embed_dim·2^i`):
-/// the reference hard-codes `[96, 192, 384, 768]`, the same thing at 96 (spec §1, quirk 1).
+/// the reference hard-codes `[96, 192, 384, 768]`, the same thing at 96 (architecture §1.1,
+/// quirk 1).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EreformerConfig {
     pub embed_dim: usize,
@@ -26,7 +27,7 @@ fn default_in_chans() -> usize {
     3
 }
 
-/// Named configurations (spec §1, *Presets*).
+/// Named configurations (architecture §1.3).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Preset {
     /// The paper's "Swin-T": 96; 2,2,6,2; 3,6,12,24.
@@ -155,7 +156,7 @@ impl EreformerConfig {
         })
     }
 
-    /// Derives every hyper-parameter the weights determine (spec §12, *Derivable*): widths and
+    /// Derives every hyper-parameter the weights determine (architecture §12.2): widths and
     /// input channels from the patch embedding, the window from the bias tables, depths by
     /// counting blocks, heads from the encoder's bias tables.
     pub fn from_weights(checkpoint: &Checkpoint) -> Result<Self, WeightsError> {

@@ -1,4 +1,4 @@
-//! The whole EReFormer network (`TransformerRecurrent`, spec §3): Swin encoder, four GRViT
+//! The whole EReFormer network (`TransformerRecurrent`, architecture §3): Swin encoder, four GRViT
 //! units with their carried states, the bottleneck, the decoder with PatchSplitting and CASC
 //! skip connections, and the head.
 
@@ -73,7 +73,7 @@ pub struct Ereformer {
 
 /// Everything that depends on the input size but not on the step: window layouts and masks,
 /// merge/split gathers, the resized position embeddings and the head's resize matrices
-/// (spec §5, §11). Built once per size by [`Ereformer::resolution`].
+/// (architecture §5, §11.3). Built once per size by [`Ereformer::resolution`].
 #[derive(Debug, Clone)]
 pub struct Resolution {
     pub height: usize,
@@ -95,13 +95,13 @@ impl Resolution {
     }
 }
 
-/// The four recurrent states `[s'_0, …, s'_3]`, each `[B, N_i, C_i]` (spec §6).
+/// The four recurrent states `[s'_0, …, s'_3]`, each `[B, N_i, C_i]` (architecture §6.3).
 #[derive(Debug, Clone, Default)]
 pub struct RecurrentState {
     pub states: Option<[Tensor<3>; 4]>,
 }
 
-/// The parts of a step, as the reference's FLOP table splits them (spec §16).
+/// The parts of a step, as the reference's FLOP table splits them (architecture §16).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Stage {
@@ -182,8 +182,8 @@ impl Trace {
 }
 
 impl Ereformer {
-    /// Builds the network from a checkpoint's tensors (keys of spec §12). Every shape is checked
-    /// and a tensor the network does not use is an error (the reference loads strictly).
+    /// Builds the network from a checkpoint's tensors (keys of architecture §12). Every shape is
+    /// checked and a tensor the network does not use is an error (the reference loads strictly).
     pub fn load(
         checkpoint: &Checkpoint,
         config: &EreformerConfig,
@@ -192,8 +192,8 @@ impl Ereformer {
         WeightLoader::with(checkpoint, device, |vb| Self::from_loader(vb, config))
     }
 
-    /// A network with freshly drawn weights (the reference's initialisation, spec §15; seeded,
-    /// so the same seed gives the same weights), and those weights as a checkpoint carrying
+    /// A network with freshly drawn weights (the reference's initialisation, architecture §15.7;
+    /// seeded, so the same seed gives the same weights), and those weights as a checkpoint carrying
     /// `config` in its metadata, ready to be saved.
     pub fn initialize(
         config: &EreformerConfig,
@@ -331,8 +331,8 @@ impl Ereformer {
         })
     }
 
-    /// The current parameters under the reference's keys (spec §12), index buffers included:
-    /// what a checkpoint of this network holds (a trained network is saved from this).
+    /// The current parameters under the reference's keys (architecture §12), index buffers
+    /// included: what a checkpoint of this network holds (a trained network is saved from this).
     pub fn export(&self) -> Result<BTreeMap<String, RawTensor>> {
         struct Collect(HashMap<ParamId, (Vec<usize>, Vec<f32>)>);
         impl ModuleVisitor for Collect {
@@ -404,7 +404,7 @@ impl Ereformer {
         self.swin_transformer.patch_embed.projection.weight.dims()[1]
     }
 
-    /// Precomputes what depends on the input size (any H, W ≥ 1; spec §11).
+    /// Precomputes what depends on the input size (any H, W ≥ 1; architecture §11).
     pub fn resolution(&self, height: usize, width: usize) -> Resolution {
         let device = self.head.norm.gamma.val().device();
         let grids = scale_grids(height, width);
@@ -562,7 +562,7 @@ impl Ereformer {
 }
 
 /// `pos_embed_i` viewed channel-first on its G×G grid, bicubic (align_corners=False) to the
-/// current grid, back to tokens (spec §5).
+/// current grid, back to tokens (architecture §5).
 fn resize_pos_embed(pos: Tensor<3>, grid: Grid, device: &Device) -> Tensor<3> {
     let [_, n, c] = pos.dims();
     let g = (n as f64).sqrt().round() as usize;

@@ -1,4 +1,4 @@
-//! The two-layer GELU feed-forward network of every transformer block (spec §2, §4.2).
+//! The two-layer GELU feed-forward network of every transformer block (architecture §2, §4.2).
 
 use burn::module::Module;
 use burn::nn::Linear;

@@ -1,4 +1,4 @@
-//! Analytic floating-point operation count of one step (spec §16): matrix multiplies,
+//! Analytic floating-point operation count of one step (architecture §16): matrix multiplies,
 //! linear layers and convolutions only, 1 multiply-add = 2 FLOP, batch 1. Window attention is
 //! counted on the padded grid, as the network computes it.
 
@@ -100,7 +100,7 @@ mod tests {
         (a / 1e9 - b_giga).abs() <= 0.006 * b_giga.max(1.0)
     }
 
-    /// The reference's own counts (`torch.utils.flop_counter`, spec §16).
+    /// The reference's own counts (`torch.utils.flop_counter`, architecture §16).
     #[test]
     fn matches_the_reference_flop_table() {
         for (preset, h, w, total, enc, grvit, dec, head) in [

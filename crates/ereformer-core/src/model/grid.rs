@@ -1,4 +1,5 @@
-//! Token grids, window partitions, shift masks and merge/split gathers (spec §2, §4.2, §4.3, §8).
+//! Token grids, window partitions, shift masks and merge/split gathers (architecture §2, §4.2,
+//! §4.3, §8, §11.3).
 //!
 //! Every re-arrangement the network makes between a `[B, h·w, C]` token map and its windows,
 //! 2×2 neighbourhoods or upsampled grid is a pure permutation with zero fill, so each is
@@ -30,7 +31,7 @@ impl Grid {
     }
 }
 
-/// The four scales' grids for an H×W input: `h_i = ceil(H / 2^(i+2))` (spec §2).
+/// The four scales' grids for an H×W input: `h_i = ceil(H / 2^(i+2))` (architecture §2).
 pub fn scale_grids(height: usize, width: usize) -> [Grid; 4] {
     let g0 = Grid::new(height.div_ceil(4), width.div_ceil(4));
     let g1 = g0.coarser();
@@ -52,7 +53,7 @@ fn with_zero_token(x: Tensor<3>) -> Tensor<3> {
 }
 
 /// `Bias_h[a, b] = T[(ia − ib + ws − 1)·(2ws − 1) + (ja − jb + ws − 1), h]` as a flat
-/// `[ws²·ws²]` index (the reference's `relative_position_index` buffer, spec §4.2).
+/// `[ws²·ws²]` index (the reference's `relative_position_index` buffer, architecture §4.2).
 pub fn relative_position_index(ws: usize) -> Vec<i64> {
     let m = ws * ws;
     let mut index = Vec::with_capacity(m * m);
@@ -69,7 +70,7 @@ pub fn relative_position_index(ws: usize) -> Vec<i64> {
 }
 
 /// Shifted-window partition of one grid: zero padding to whole windows, the cyclic shift
-/// `roll(−s, −s)` on the padded grid, and the −100 mask between shifted regions (spec §4.2,
+/// `roll(−s, −s)` on the padded grid, and the −100 mask between shifted regions (architecture §4.2,
 /// quirk 3: padding is not masked, windows are never clamped, the mask lives on the padded grid).
 #[derive(Debug, Clone)]
 pub struct WindowLayout {
@@ -169,7 +170,7 @@ impl WindowLayout {
     }
 }
 
-/// The 2×2 gather of a patch merge, channel-major (`c·4 + 2ki + kj`, spec §4.3).
+/// The 2×2 gather of a patch merge, channel-major (`c·4 + 2ki + kj`, architecture §4.3).
 #[derive(Debug, Clone)]
 pub struct MergeLayout {
     pub input: Grid,
@@ -213,7 +214,7 @@ impl MergeLayout {
     }
 }
 
-/// The inverse re-arrangement of a patch split (spec §8): `out[2R+ki, 2Cc+kj, c] =
+/// The inverse re-arrangement of a patch split (architecture §8): `out[2R+ki, 2Cc+kj, c] =
 /// y[R, Cc, c·4 + 2ki + kj]` for the kept `th//2 × tw//2` input tokens, zero elsewhere
 /// (quirk 4: an odd target drops the last input row/column and leaves a zero one).
 #[derive(Debug, Clone)]

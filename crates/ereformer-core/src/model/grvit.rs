@@ -1,4 +1,4 @@
-//! Gate Recurrent ViT unit (`GRViT_i`, spec §6): linear attention over the current features
+//! Gate Recurrent ViT unit (`GRViT_i`, architecture §6): linear attention over the current features
 //! and the carried state, a sigmoid update gate producing the next state, and an MLP.
 //!
 //! The reference computes `(φ(q)·φ(k)ᵀ)·v` with an N×N matrix; nothing non-linear sits between

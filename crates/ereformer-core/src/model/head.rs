@@ -1,4 +1,4 @@
-//! The prediction head (spec §10): LN (eps 1e-6), a 3×3 convolution at 1/4 scale, an
+//! The prediction head (architecture §10): LN (eps 1e-6), a 3×3 convolution at 1/4 scale, an
 //! align-corners bicubic resize to the input size, then 3×3 + ReLU, 1×1 and a sigmoid.
 
 use burn::module::Module;

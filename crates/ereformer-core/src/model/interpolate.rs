@@ -1,4 +1,4 @@
-//! PyTorch's bicubic interpolation as a pair of resampling matrices (spec §5).
+//! PyTorch's bicubic interpolation as a pair of resampling matrices (architecture §5.2).
 //!
 //! A separable resize `out = R_y · in · R_xᵀ` is two matrix products, so the same code runs on
 //! every backend and in autodiff, and the matrices are built once per input size.

@@ -1,5 +1,6 @@
-//! The EReFormer network on burn tensors, one file per building block (spec
-//! `shared/specs/architecture.md`). The backend is burn's run-time [`burn::tensor::Device`].
+//! The EReFormer network on burn tensors, one file per building block (`docs/architecture.md`;
+//! "architecture §N" in this crate's comments is its section N). The backend is burn's run-time
+//! [`burn::tensor::Device`]; [`cpu`] is the native CPU path (architecture §18).
 
 pub mod attention;
 pub mod casc;

@@ -1,4 +1,4 @@
-//! Patch embedding (`SwinTransformer.patch_embed`, spec §4.1): a 4×4 stride-4 convolution
+//! Patch embedding (`SwinTransformer.patch_embed`, architecture §4.1): a 4×4 stride-4 convolution
 //! over the zero-padded input, flattened to tokens and layer-normed.
 
 use burn::module::Module;

@@ -1,4 +1,4 @@
-//! Patch merging (`SwinTransformer.stages.i.downsample`, spec §4.3): 2×2 neighbourhoods
+//! Patch merging (`SwinTransformer.stages.i.downsample`, architecture §4.3): 2×2 neighbourhoods
 //! concatenated channel-major (`nn.Unfold` order), layer-normed and reduced to 2C.
 
 use burn::module::Module;

@@ -1,8 +1,8 @@
-//! Patch splitting (`PatchSplitting1/2/3`, spec §8): the decoder's upsampling, a linear
+//! Patch splitting (`PatchSplitting1/2/3`, architecture §8): the decoder's upsampling, a linear
 //! increase to 4·Cout followed by the inverse of the merge's 2×2 re-arrangement.
 //!
-//! The target grid is the encoder's own grid at the finer scale (spec §8, §11), which equals
-//! the reference's `img_size`-derived target wherever the reference runs.
+//! The target grid is the encoder's own grid at the finer scale (architecture §8, §11), which
+//! equals the reference's `img_size`-derived target wherever the reference runs.
 
 use burn::module::Module;
 use burn::nn::{LayerNorm, Linear};

@@ -1,5 +1,5 @@
-//! Swin Transformer block (mmseg `SwinBlock`, spec §4.2): the encoder's `stages.i.blocks.j`,
-//! the bottleneck `resblock_*` and every `decoder*_block*`.
+//! Swin Transformer block (mmseg `SwinBlock`, architecture §4.2): the encoder's
+//! `stages.i.blocks.j`, the bottleneck `resblock_*` and every `decoder*_block*`.
 
 use burn::module::Module;
 use burn::nn::LayerNorm;
@@ -10,7 +10,7 @@ use super::ffn::FeedForward;
 use super::grid::WindowLayout;
 use crate::weights::{Result, WeightLoader};
 
-/// `x + W-MSA(LN1(x))`, then `x + FFN(LN2(x))`; shifted when `shifted` (spec §4.2).
+/// `x + W-MSA(LN1(x))`, then `x + FFN(LN2(x))`; shifted when `shifted` (architecture §4.2).
 #[derive(Module, Debug)]
 pub struct SwinBlock {
     pub norm1: LayerNorm,

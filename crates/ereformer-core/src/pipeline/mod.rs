@@ -276,9 +276,8 @@ impl StreamSpec {
     }
 }
 
-/// Maps event time to ROS time (spec `event-formats.md` §4): EVT3 times are sensor time,
-/// shifted by the first message's header stamp minus its first event time; the other
-/// encodings are already ROS time.
+/// Maps event time to ROS time (formats §9): EVT3 times are sensor time, shifted by the first
+/// message's header stamp minus its first event time; the other encodings are already ROS time.
 struct RosClock {
     sensor_time: bool,
     offset_us: Option<i64>,

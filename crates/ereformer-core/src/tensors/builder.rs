@@ -1,5 +1,4 @@
-//! [`TensorBuilder`]: one tensor per bin, with crop and resize (spec
-//! `event-representations.md` §3, §4).
+//! [`TensorBuilder`]: one tensor per bin, with crop and resize (representations §3, §4).
 
 use ndarray::Array3;
 
@@ -104,8 +103,8 @@ impl TensorBuilder {
         }
     }
 
-    /// The tensor of one bin (an empty bin gives the empty step of §2: zero voxel, zero
-    /// histogram, white frame, decayed time surface).
+    /// The tensor of one bin (an empty bin gives the empty step of representations §2.2: zero
+    /// voxel, zero histogram, white frame, decayed time surface).
     pub fn build(&mut self, bin: &Bin) -> Array3<f32> {
         let (w, h) = (self.width, self.height);
         let full = match self.repr {
@@ -119,7 +118,7 @@ impl TensorBuilder {
             ),
             Representation::Voxel { bins } => {
                 // Normalised at full sensor size, then cropped: the reference normalises the
-                // loaded full-size grid before its crop (spec §3.3, §4).
+                // loaded full-size grid before its crop (representations §3.3, §4).
                 let mut v = build_voxel(&bin.events, bins, w, h);
                 if self.opts.normalize_voxel {
                     normalize_voxel(&mut v);

@@ -1,4 +1,4 @@
-//! Crop and resize (spec `event-representations.md` §4).
+//! Crop and resize (representations §4).
 
 use ndarray::{s, Array3};
 

@@ -1,4 +1,4 @@
-//! The reference's `frame` input (spec `event-representations.md` §3.1, MUST (ref)).
+//! The reference's `frame` input (representations §3.1, MUST (ref)).
 //!
 //! E2Depth's `events_to_rgb` (white canvas; each event overwrites its pixel: ON blue, OFF red),
 //! read back by `cv2.imread` as BGR and divided by 255: no event (1,1,1), last ON (1,0,0),

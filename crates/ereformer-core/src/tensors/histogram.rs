@@ -1,4 +1,4 @@
-//! Event histogram (spec `event-representations.md` §3.2, engine definition).
+//! Event histogram (representations §3.2, an engine rule).
 
 use ndarray::Array3;
 

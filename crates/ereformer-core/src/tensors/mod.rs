@@ -1,4 +1,4 @@
-//! Bins to network input tensors (spec `shared/specs/event-representations.md` §3–§4).
+//! Bins to network input tensors (`docs/representations.md` §3–§4).
 //!
 //! Tensors are `ndarray::Array3<f32>` laid out `[C, H, W]`. [`TensorBuilder`] is stateful (the
 //! time surface remembers across bins until a reset) and applies the optional crop, then the

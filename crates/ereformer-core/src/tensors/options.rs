@@ -1,4 +1,4 @@
-//! Tensor options (spec `event-representations.md` §3.1–§3.4, §4).
+//! Tensor options (representations §3.1–§3.4, §4).
 
 use super::crop::Crop;
 

@@ -1,17 +1,17 @@
-//! The tensor kinds (spec `event-representations.md` §3).
+//! The tensor kinds (representations §3).
 
 use super::error::TensorsError;
 
 /// Which tensor a bin becomes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Representation {
-    /// The reference's 3-channel (BGR) event image, §3.1.
+    /// The reference's 3-channel (BGR) event image, representations §3.1.
     Frame,
-    /// Per-pixel ON/OFF counts, §3.2.
+    /// Per-pixel ON/OFF counts, representations §3.2.
     Histogram,
-    /// The E2VID/E2Depth voxel grid with `bins` temporal bins, §3.3.
+    /// The E2VID/E2Depth voxel grid with `bins` temporal bins, representations §3.3.
     Voxel { bins: usize },
-    /// Exponentially decayed latest-event time per pixel and polarity, §3.4.
+    /// Exponentially decayed latest-event time per pixel and polarity, representations §3.4.
     TimeSurface,
 }
 

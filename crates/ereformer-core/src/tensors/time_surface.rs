@@ -1,5 +1,5 @@
-//! Global time surface (spec `event-representations.md` §3.4; tonic's `to_timesurface_numpy`
-//! with the channels swapped).
+//! Global time surface (representations §3.4; tonic's `to_timesurface_numpy` with the channels
+//! swapped).
 
 use ndarray::Array3;
 

@@ -1,6 +1,5 @@
-//! The E2VID/E2Depth voxel grid and the reference's normalisation (spec
-//! `event-representations.md` §3.3, MUST (ref): `events_to_voxel_grid`,
-//! `DENSE_Data.normalize_voxelgrid`).
+//! The E2VID/E2Depth voxel grid and the reference's normalisation (representations §3.3,
+//! MUST (ref): `events_to_voxel_grid`, `DENSE_Data.normalize_voxelgrid`).
 
 use ndarray::Array3;
 

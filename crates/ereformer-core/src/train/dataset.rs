@@ -1,6 +1,6 @@
 //! Training data: MCAP recordings with an event topic and a depth topic (MVSEC's layout, or what
 //! `ereformer simulate` writes), cut into sequences of L consecutive (events, depth) pairs
-//! (spec `architecture.md` §15, *Sequences* and *Augmentation*).
+//! (architecture §15.1, §15.3, §15.4).
 //!
 //! Item k of a recording is the bin of events between depth stamps k−1 and k (binned with
 //! [`BinningMode::Stamps`]) turned into the network input by a [`TensorBuilder`], paired with

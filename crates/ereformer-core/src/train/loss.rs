@@ -1,6 +1,6 @@
-//! The paper's training loss (spec `architecture.md` §15, *Loss per step t*): the scale-invariant
-//! log loss on the valid targets plus the multi-scale gradient loss, each summed over a
-//! sequence's steps and divided by its length.
+//! The paper's training loss (architecture §15.5): the scale-invariant log loss on the valid
+//! targets plus the multi-scale gradient loss, each summed over a sequence's steps and divided by
+//! its length.
 //!
 //! Both take `pred`, `target` `[B, 1, H, W]` in normalised log depth; targets that are NaN (no
 //! ground truth) are outside every mask, as in the reference, where NaN comparisons are false

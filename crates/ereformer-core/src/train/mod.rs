@@ -1,10 +1,10 @@
-//! Training the network with burn's autodiff, following the reference's recipe (spec
-//! `shared/specs/architecture.md` §15): sequences of L bins with the recurrent state reset at
-//! the start of each and carried (not detached) through it, one backward per batch of
-//! sequences; the scale-invariant + multi-scale gradient loss ([`loss`]); AdamW with a
-//! one-cycle schedule ([`schedule`]) and global gradient-norm clipping; random rescale, flip
-//! and crop ([`dataset`]); periodic validation with [`crate::eval`]'s metrics; checkpoints that
-//! `infer` loads and `--resume` continues exactly ([`checkpoint`]).
+//! Training the network with burn's autodiff, following the reference's recipe (architecture §15):
+//! sequences of L bins with the recurrent state reset at the start of each and carried (not
+//! detached) through it, one backward per batch of sequences; the scale-invariant + multi-scale
+//! gradient loss ([`loss`]); AdamW with a one-cycle schedule ([`schedule`]) and global
+//! gradient-norm clipping; random rescale, flip and crop ([`dataset`]); periodic validation with
+//! [`crate::eval`]'s metrics; checkpoints that `infer` loads and `--resume` continues exactly
+//! ([`checkpoint`]).
 //!
 //! Left out of the reference's recipe: dropout and drop-path (the network has none; it is the
 //! inference network) and the β1 cycling of `OneCycleLR` (burn's AdamW has a fixed β1).
@@ -63,7 +63,7 @@ pub enum Budget {
 }
 
 /// Everything that shapes a run, besides the data and the starting weights. The defaults are
-/// the reference's (spec §15), with `max_lr` raised for short runs from scratch.
+/// the reference's (architecture §15.6); a short run from scratch wants a larger `lr`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrainConfig {
     pub data: DatasetConfig,

@@ -1,5 +1,5 @@
-//! The one-cycle learning-rate schedule (spec `architecture.md` §15: PyTorch's `OneCycleLR`,
-//! stepped every batch, with its defaults: two phases, cosine annealing, `pct_start` 0.3).
+//! The one-cycle learning-rate schedule (architecture §15.6: PyTorch's `OneCycleLR`, stepped every
+//! batch, with its defaults: two phases, cosine annealing, `pct_start` 0.3).
 
 /// `OneCycleLR(max_lr, total_steps, pct_start, div_factor, final_div_factor,
 /// anneal_strategy='cos', three_phase=False)`.

@@ -1,6 +1,6 @@
-//! A checkpoint file's table of named tensors (spec §13): what each tensor is (shape, element
-//! type, where its bytes lie) is known when the file is opened, its values only once a caller
-//! asks for that key with the shape it expects.
+//! A checkpoint file's table of named tensors (architecture §13): what each tensor is (shape,
+//! element type, where its bytes lie) is known when the file is opened, its values only once a
+//! caller asks for that key with the shape it expects.
 //!
 //! A file can claim far more than it holds: a stride-0 view (`torch.zeros(1).expand(2**31)`)
 //! keeps one element and declares two thousand million, and a safetensors header can name

@@ -1,5 +1,5 @@
 //! Fresh weights for a configuration, drawn the way the reference initialises a model
-//! (spec §15, *Init*), so a preset can run end to end before trained weights exist.
+//! (architecture §15.7), so a preset can run end to end before trained weights exist.
 
 use std::collections::BTreeMap;
 

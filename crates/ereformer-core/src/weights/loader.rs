@@ -56,7 +56,7 @@ pub fn param_id_for(key: &str) -> ParamId {
 /// model does not use (the reference loads strictly).
 ///
 /// `prefix` scopes keys the way the state dict nests them (`pp("GRViT_0").pp("norm1")`), so
-/// every constructor names exactly the keys of the reference (spec §12).
+/// every constructor names exactly the keys of the reference (architecture §12).
 pub struct WeightLoader<'a> {
     source: Source<'a>,
     device: Device,
@@ -233,8 +233,8 @@ impl<'a> WeightLoader<'a> {
 
     /// `Linear(d_in → d_out)` from `weight [d_out, d_in]` (PyTorch layout) and `bias [d_out]`.
     pub fn linear(&self, d_in: usize, d_out: usize, bias: bool) -> Result<Linear> {
-        // PyTorch's default Linear weights (the reference's own init leaves them, spec §15),
-        // biases zeroed by its `init_weights()`.
+        // PyTorch's default Linear weights (the reference's own init leaves them, architecture
+        // §15.7), biases zeroed by its `init_weights()`.
         let weight = self.tensor("weight", [d_out, d_in], Init::fan_in_uniform(d_in))?;
         let bias = if bias {
             Some(self.param("bias", [d_out], Init::Zeros)?)

@@ -1,4 +1,4 @@
-//! Checkpoint loading (spec `shared/specs/architecture.md` §12–§14).
+//! Checkpoint loading (architecture §12–§14).
 //!
 //! A [`Checkpoint`] is the flat table of named tensors a network is built from, plus the
 //! hyper-parameters found beside them. It reads the reference trainer's `*.pth.tar` files

@@ -1,7 +1,7 @@
-//! Encoder initialisation from Microsoft Swin checkpoints (spec §14), as the reference's
+//! Encoder initialisation from Microsoft Swin checkpoints (architecture §14), as the reference's
 //! `SwinTransformer.init_weights(pretrained)` does before training: rename Microsoft's keys to
-//! the mmseg layout, permute the patch-merging weights (§4.3), and load what matches into the
-//! encoder, leaving everything else (`norm0..3`, GRViT, decoder, head) as initialised.
+//! the mmseg layout, permute the patch-merging weights (architecture §4.3), and load what matches
+//! into the encoder, leaving everything else (`norm0..3`, GRViT, decoder, head) as initialised.
 
 use std::collections::BTreeMap;
 
@@ -65,7 +65,8 @@ fn is_merge_tensor(reference: &str) -> bool {
 }
 
 /// Reorders the last axis (4C wide) of a merge tensor. `to_reference`: Microsoft's part-major
-/// `(ki + 2kj)·C + c` → the reference's channel-major `c·4 + 2ki + kj` (§4.3); else back.
+/// `(ki + 2kj)·C + c` → the reference's channel-major `c·4 + 2ki + kj` (architecture §4.3); else
+/// back.
 fn permute_merge(t: &RawTensor, to_reference: bool) -> std::result::Result<RawTensor, String> {
     let TensorValues::F32(values) = &t.values else {
         return Err("a merge tensor holds integers".into());

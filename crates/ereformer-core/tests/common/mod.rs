@@ -1,4 +1,4 @@
-//! Test helpers shared by the integration tests: where `shared/` (specs, fixtures, golden data)
+//! Test helpers shared by the integration tests: where `shared/` (fixtures, golden data)
 //! lies relative to the repository, [`synthetic`] recordings with a ground-truth depth topic
 //! beside the events, and [`address_limit`] for running a hostile-input test in a child
 //! process under `RLIMIT_AS`.

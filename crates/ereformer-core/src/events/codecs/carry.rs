@@ -71,7 +71,7 @@ impl<const N: usize> Carry<N> {
         Some(before)
     }
 
-    /// Starts a new message: a partial word left over is dropped (the spec ignores it).
+    /// Starts a new message: a partial word left over is dropped (formats §8 ignores it).
     pub fn clear(&mut self) {
         self.len = 0;
         self.fed = 0;

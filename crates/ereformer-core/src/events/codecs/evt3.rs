@@ -1,4 +1,4 @@
-//! Prophesee EVT 3.0 decoder (spec `event-formats.md` §3.1).
+//! Prophesee EVT 3.0 decoder (formats §8.1).
 
 use super::carry::Carry;
 use super::{PacketContext, PayloadDecoder};
@@ -15,7 +15,7 @@ const JITTER_TICKS: u64 = 10;
 const MAX_TICK_GAP: u64 = 256;
 
 /// EVT3 state. Time base, wraps and addresses persist across the messages of a topic; the
-/// message's `time_base` and header stamp are not used (spec §3.1, §4).
+/// message's `time_base` and header stamp are not used (formats §8.1, §9).
 #[derive(Debug, Clone, Default)]
 pub struct Evt3Decoder {
     /// `(wraps << 24) | (time_high << 12)`.
@@ -158,7 +158,7 @@ impl PayloadDecoder for Evt3Decoder {
     }
 
     fn end_message(&mut self) {
-        // An odd trailing byte is ignored (spec §3.1).
+        // An odd trailing byte is ignored (formats §8.1).
         self.carry.clear();
     }
 }

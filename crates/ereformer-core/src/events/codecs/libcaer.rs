@@ -1,4 +1,4 @@
-//! Uncompressed libcaer polarity events (spec `event-formats.md` §3.2).
+//! Uncompressed libcaer polarity events (formats §8.2).
 
 use super::carry::Carry;
 use super::{base_us, PacketContext, PayloadDecoder};

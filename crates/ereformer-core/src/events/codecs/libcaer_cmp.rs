@@ -1,4 +1,4 @@
-//! Compressed libcaer decoder, libcaer_driver's default (spec `event-formats.md` §3.3).
+//! Compressed libcaer decoder, libcaer_driver's default (formats §8.3).
 
 use super::carry::Carry;
 use super::{base_us, PacketContext, PayloadDecoder};
@@ -24,7 +24,7 @@ impl LibcaerCmpDecoder {
     #[inline(always)]
     fn t(&self) -> i64 {
         // floor((time_base + offset_us * 1000) / 1000) = floor(time_base / 1000) + offset_us.
-        // (Not the C++ decoder's multiplied sum: see the spec's "Trap".)
+        // (Not the C++ decoder's multiplied sum: see the trap in formats §8.3.)
         self.base_us
             .wrapping_add((self.time_high | self.time_low) as i64)
     }

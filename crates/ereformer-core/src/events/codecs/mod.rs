@@ -1,9 +1,9 @@
-//! Payload decoders of `EventPacket.encoding` (spec `event-formats.md` §3).
+//! Payload decoders of `EventPacket.encoding` (formats §8).
 //!
 //! Each decoder is a state machine fed byte slices: [`PayloadDecoder::begin_message`] with the
 //! message's fields, any number of [`PayloadDecoder::feed`] calls (a word may straddle two
 //! calls), then [`PayloadDecoder::end_message`], which drops a trailing partial word. State that
-//! the spec says persists across messages (EVT3 time base and wraps, libcaer_cmp addresses)
+//! formats §8 says persists across messages (EVT3 time base and wraps, libcaer_cmp addresses)
 //! lives in the decoder, so one decoder serves one topic.
 
 mod carry;
@@ -25,7 +25,7 @@ use super::event::EventSink;
 /// The fields of the message a payload belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct PacketContext {
-    /// `EventPacket.time_base`, ns (ignored by EVT3, spec §3.1).
+    /// `EventPacket.time_base`, ns (ignored by EVT3, formats §8.1).
     pub time_base_ns: u64,
     pub width: u32,
     pub height: u32,
@@ -41,7 +41,7 @@ pub trait PayloadDecoder {
     fn end_message(&mut self);
 }
 
-/// The payload encodings (spec §3).
+/// The payload encodings (formats §8).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PayloadEncoding {
     Evt3,

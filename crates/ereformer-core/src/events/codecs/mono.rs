@@ -1,4 +1,4 @@
-//! The deprecated `mono` encoding (spec `event-formats.md` §3.4).
+//! The deprecated `mono` encoding (formats §8.4).
 
 use super::carry::Carry;
 use super::{PacketContext, PayloadDecoder};

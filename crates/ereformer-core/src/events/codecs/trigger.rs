@@ -1,4 +1,4 @@
-//! The deprecated `trigger` encoding (spec `event-formats.md` §3.4): triggers only.
+//! The deprecated `trigger` encoding (formats §8.4): triggers only.
 
 use super::carry::Carry;
 use super::{PacketContext, PayloadDecoder};

@@ -1,4 +1,4 @@
-//! Shifted-window attention on host buffers (spec §4.2, §9): the per-size window tables
+//! Shifted-window attention on host buffers (architecture §4.2, §9): the per-size window tables
 //! (gather, scatter, −100 mask) and the per-window softmax attention kernel.
 
 use std::cell::RefCell;
@@ -95,7 +95,7 @@ impl CpuWindows {
     }
 
     /// `out[b, slot] = LN(x[b, token(slot)])`, or 0 for a padded slot (the zero padding comes
-    /// after the norm, spec §4.2): LN fused into the window gather.
+    /// after the norm, architecture §4.2): LN fused into the window gather.
     pub fn gather_norm(&self, x: &[f32], batch: usize, c: usize, ln: &LnParams, out: &mut [f32]) {
         self.for_each_slot(x, batch, c, out, |row, src| match src {
             Some(src) => layer_norm_row(src, &ln.gamma, &ln.beta, ln.eps, row),

@@ -1,5 +1,5 @@
-//! The head's image-sized work: 3×3 convolutions as shifted GEMMs over channel-last maps with
-//! a zero border, and the separable 4-tap bicubic resize (spec §5, §10).
+//! The head's image-sized work: 3×3 convolutions as shifted GEMMs over channel-last maps with a
+//! zero border, and the separable 4-tap bicubic resize (architecture §5.2, §10, §18.8).
 //!
 //! A map of h×w pixels with C channels is stored as `[(h + 3)·(w + 2), C]`: one zero row above,
 //! one zero column each side, two zero rows below. Output pixel `j = y·(w+2) + x` of a 3×3

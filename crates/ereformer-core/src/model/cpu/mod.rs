@@ -1,6 +1,7 @@
 //! A native CPU forward path for the EReFormer network: the same math as the burn network
 //! ([`crate::model::Ereformer::forward`], every quirk included), on plain `f32` buffers with
-//! fused kernels, tuned GEMMs and a thread pool of its own.
+//! fused kernels, tuned GEMMs and a thread pool of its own (architecture §18; §18.10 says when
+//! it runs).
 //!
 //! * [`gemm`]: the matrix multiplies (`matrixmultiply` or `gemm`, both with run-time CPU
 //!   feature detection) and the linear layers.

@@ -33,8 +33,8 @@ pub struct CpuResolution {
     pub head_cols: Taps,
 }
 
-/// The four recurrent states as host buffers `[B, N_i, C_i]`; zeros after a reset (spec §6:
-/// a missing state is zeros).
+/// The four recurrent states as host buffers `[B, N_i, C_i]`; zeros after a reset (architecture
+/// §6.3: a missing state is zeros).
 #[derive(Debug, Clone, Default)]
 pub struct CpuState {
     pub batch: usize,
@@ -614,7 +614,7 @@ impl CpuNetwork {
         merge.reduction.forward(t, rows, 4 * c, x);
     }
 
-    /// PatchSplitting `k` of `ws.x` (grid `from`) to grid `to` → `ws.u` (spec §8, quirk 4).
+    /// PatchSplitting `k` of `ws.x` (grid `from`) to grid `to` → `ws.u` (architecture §8, quirk 4).
     fn split(&self, k: usize, batch: usize, from: Grid, to: Grid, ws: &mut Workspace) {
         let split = &self.p.decoders[k].split;
         let cin = split.increase.d_in;
@@ -652,7 +652,7 @@ impl CpuNetwork {
         });
     }
 
-    /// GRViT_i (spec §6) on `ws.feats[i]` with state `s` (updated in place) → `ws.outs[i]`.
+    /// GRViT_i (architecture §6) on `ws.feats[i]` with state `s` (updated in place) → `ws.outs[i]`.
     #[allow(clippy::too_many_arguments)]
     fn grvit(
         &self,
@@ -1061,7 +1061,7 @@ fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
 }
 
 /// `pos [G², C]` viewed as `[C, G, G]`, bicubic (align_corners=False) to the grid, as `[N, C]`
-/// (spec §5), with the same f32 resampling matrices as the burn path.
+/// (architecture §5), with the same f32 resampling matrices as the burn path.
 fn resize_pos_embed(pos: &[f32], g: usize, grid: Grid, c: usize) -> Vec<f32> {
     let ry = bicubic_matrix(g, grid.h, false);
     let rx = bicubic_matrix(g, grid.w, false);
