@@ -1,6 +1,7 @@
 //! A native CPU forward path for the EReFormer network: the same math as the burn network
 //! ([`crate::model::Ereformer::forward`], every quirk included), on plain `f32` buffers with
-//! fused kernels, tuned GEMMs and a thread pool of its own.
+//! fused kernels, tuned GEMMs and a thread pool of its own (architecture §18; §18.10 says when
+//! it runs).
 //!
 //! The modules, lowest layer first; each uses only those above it in this list:
 //!
@@ -17,8 +18,8 @@
 //! * [`gemm`]: the matrix multiplies (packed micro-kernels, `matrixmultiply` or `gemm` for
 //!   unpacked operands) and the linear layers.
 //! * [`attention`]: window tables and the shifted-window attention kernel.
-//! * [`head`]: the head's convolutions (shifted GEMMs) and bicubic resize (4-tap, separable).
 //! * [`params`]: the parameters copied out of a loaded burn network.
+//! * [`head`]: the head's convolutions (shifted GEMMs) and bicubic resize (4-tap, separable).
 //! * [`network`]: [`CpuNetwork`], [`CpuResolution`], [`CpuState`], [`Workspace`].
 
 pub mod amx;
