@@ -69,50 +69,51 @@ pub fn relative_position_index(ws: usize) -> Vec<i64> {
     index
 }
 
-/// Shifted-window partition of one grid: zero padding to whole windows, the cyclic shift
-/// `roll(−s, −s)` on the padded grid, and the −100 mask between shifted regions (architecture §4.2,
-/// quirk 3: padding is not masked, windows are never clamped, the mask lives on the padded grid).
+/// Marks a padded window slot: its input is exactly zero (quirk 3).
+pub const PAD_SLOT: u32 = u32::MAX;
+
+/// The index tables of one grid's shifted-window partition (zero padding to whole windows, the
+/// cyclic shift `roll(−s, −s)` on the padded grid, the −100 mask between shifted regions; see
+/// [`WindowLayout`]), computed once per input size. The burn path's [`WindowLayout`] uploads
+/// them as tensors; the native kernels gather and scatter with them directly
+/// (`model/cpu/attention.rs`).
 #[derive(Debug, Clone)]
-pub struct WindowLayout {
+pub struct WindowTables {
     pub grid: Grid,
     pub window: usize,
     pub shift: usize,
     /// Windows per batch element.
     pub windows: usize,
-    /// `[windows·ws²]` token index (or N for a padded position) for each window slot.
-    partition: Tensor<1, Int>,
-    /// `[N]` window slot of each token, undoing shift and padding.
-    reverse: Tensor<1, Int>,
-    /// `[windows, ws², ws²]`, present when shifted.
-    pub mask: Option<Tensor<3>>,
+    /// `[windows·ws²]`: the token of each slot, or [`PAD_SLOT`].
+    pub partition: Vec<u32>,
+    /// `[N]`: the slot of each token, undoing shift and padding.
+    pub reverse: Vec<u32>,
+    /// `[windows, ws², ws²]` when shifted: 0 within a region, −100 across.
+    pub mask: Option<Vec<f32>>,
 }
 
-impl WindowLayout {
-    pub fn new(grid: Grid, window: usize, shift: usize, device: &Device) -> Self {
-        let ws = window;
+impl WindowTables {
+    pub fn new(grid: Grid, ws: usize, shift: usize) -> Self {
         let hp = grid.h.div_ceil(ws) * ws;
         let wp = grid.w.div_ceil(ws) * ws;
         let (nwr, nwc) = (hp / ws, wp / ws);
         let m = ws * ws;
-        let n = grid.tokens();
         let slot =
             |pr: usize, pc: usize| ((pr / ws) * nwc + pc / ws) * m + (pr % ws) * ws + pc % ws;
-
-        let mut partition = vec![n as i64; nwr * nwc * m];
+        let mut partition = vec![PAD_SLOT; nwr * nwc * m];
         for pr in 0..hp {
             for pc in 0..wp {
-                // The shifted frame holds at (pr, pc) what the padded grid holds at (pr+s, pc+s).
                 let (r, c) = ((pr + shift) % hp, (pc + shift) % wp);
                 if r < grid.h && c < grid.w {
-                    partition[slot(pr, pc)] = (r * grid.w + c) as i64;
+                    partition[slot(pr, pc)] = (r * grid.w + c) as u32;
                 }
             }
         }
-        let mut reverse = Vec::with_capacity(n);
+        let mut reverse = Vec::with_capacity(grid.tokens());
         for r in 0..grid.h {
             for c in 0..grid.w {
                 let (pr, pc) = ((r + hp - shift % hp) % hp, (c + wp - shift % wp) % wp);
-                reverse.push(slot(pr, pc) as i64);
+                reverse.push(slot(pr, pc) as u32);
             }
         }
         let mask = (shift > 0).then(|| {
@@ -139,13 +140,55 @@ impl WindowLayout {
                     }
                 }
             }
-            Tensor::from_data(TensorData::new(values, [nwr * nwc, m, m]), device)
+            values
+        });
+        Self {
+            grid,
+            window: ws,
+            shift,
+            windows: nwr * nwc,
+            partition,
+            reverse,
+            mask,
+        }
+    }
+}
+
+/// Shifted-window partition of one grid: zero padding to whole windows, the cyclic shift
+/// `roll(−s, −s)` on the padded grid, and the −100 mask between shifted regions (architecture §4.2,
+/// quirk 3: padding is not masked, windows are never clamped, the mask lives on the padded grid).
+#[derive(Debug, Clone)]
+pub struct WindowLayout {
+    pub grid: Grid,
+    pub window: usize,
+    pub shift: usize,
+    /// Windows per batch element.
+    pub windows: usize,
+    /// `[windows·ws²]` token index (or N for a padded position) for each window slot.
+    partition: Tensor<1, Int>,
+    /// `[N]` window slot of each token, undoing shift and padding.
+    reverse: Tensor<1, Int>,
+    /// `[windows, ws², ws²]`, present when shifted.
+    pub mask: Option<Tensor<3>>,
+}
+
+impl WindowLayout {
+    pub fn new(grid: Grid, window: usize, shift: usize, device: &Device) -> Self {
+        let tables = WindowTables::new(grid, window, shift);
+        let n = grid.tokens() as i64;
+        let m = window * window;
+        let partition = (tables.partition.iter())
+            .map(|&t| if t == PAD_SLOT { n } else { i64::from(t) })
+            .collect();
+        let reverse = tables.reverse.iter().map(|&s| i64::from(s)).collect();
+        let mask = (tables.mask).map(|values| {
+            Tensor::from_data(TensorData::new(values, [tables.windows, m, m]), device)
         });
         Self {
             grid,
             window,
             shift,
-            windows: nwr * nwc,
+            windows: tables.windows,
             partition: index_tensor(partition, device),
             reverse: index_tensor(reverse, device),
             mask,

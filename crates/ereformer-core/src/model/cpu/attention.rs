@@ -8,88 +8,10 @@ use super::threads;
 use super::gemm::gemm_serial;
 use super::kernels::{layer_norm_row, softmax_in_place, softmax_row, LnParams};
 use super::view::Mat;
-use crate::model::grid::{relative_position_index, Grid};
+use crate::model::grid::{relative_position_index, WindowTables, PAD_SLOT};
 
-/// Marks a padded window slot (its input is exactly zero, quirk 3).
-pub const PAD: u32 = u32::MAX;
-
-/// The window partition of one grid with one shift: the same tables as
-/// [`crate::model::grid::WindowLayout`], as plain indices.
-#[derive(Debug, Clone)]
-pub struct CpuWindows {
-    pub grid: Grid,
-    pub window: usize,
-    pub shift: usize,
-    pub windows: usize,
-    /// `[windows·ws²]`: the token of each slot, or [`PAD`].
-    pub partition: Vec<u32>,
-    /// `[N]`: the slot of each token.
-    pub reverse: Vec<u32>,
-    /// `[windows, ws², ws²]` when shifted.
-    pub mask: Option<Vec<f32>>,
-}
-
-impl CpuWindows {
-    pub fn new(grid: Grid, ws: usize, shift: usize) -> Self {
-        let hp = grid.h.div_ceil(ws) * ws;
-        let wp = grid.w.div_ceil(ws) * ws;
-        let (nwr, nwc) = (hp / ws, wp / ws);
-        let m = ws * ws;
-        let slot =
-            |pr: usize, pc: usize| ((pr / ws) * nwc + pc / ws) * m + (pr % ws) * ws + pc % ws;
-        let mut partition = vec![PAD; nwr * nwc * m];
-        for pr in 0..hp {
-            for pc in 0..wp {
-                let (r, c) = ((pr + shift) % hp, (pc + shift) % wp);
-                if r < grid.h && c < grid.w {
-                    partition[slot(pr, pc)] = (r * grid.w + c) as u32;
-                }
-            }
-        }
-        let mut reverse = Vec::with_capacity(grid.tokens());
-        for r in 0..grid.h {
-            for c in 0..grid.w {
-                let (pr, pc) = ((r + hp - shift % hp) % hp, (c + wp - shift % wp) % wp);
-                reverse.push(slot(pr, pc) as u32);
-            }
-        }
-        let mask = (shift > 0).then(|| {
-            let region = |p: usize, len: usize| {
-                if p < len.saturating_sub(ws) {
-                    0
-                } else if p < len.saturating_sub(shift) {
-                    1
-                } else {
-                    2
-                }
-            };
-            let mut values = Vec::with_capacity(nwr * nwc * m * m);
-            for wr in 0..nwr {
-                for wc in 0..nwc {
-                    let label = |a: usize| {
-                        let (pr, pc) = (wr * ws + a / ws, wc * ws + a % ws);
-                        3 * region(pr, hp) + region(pc, wp)
-                    };
-                    for a in 0..m {
-                        for b in 0..m {
-                            values.push(if label(a) == label(b) { 0.0f32 } else { -100.0 });
-                        }
-                    }
-                }
-            }
-            values
-        });
-        Self {
-            grid,
-            window: ws,
-            shift,
-            windows: nwr * nwc,
-            partition,
-            reverse,
-            mask,
-        }
-    }
-
+/// The native kernels' gathers and scatters over a partition's tables.
+impl WindowTables {
     /// Window slots per batch element.
     pub fn slots(&self) -> usize {
         self.windows * self.window * self.window
@@ -136,7 +58,7 @@ impl CpuWindows {
     pub fn token_row(&self, s: usize) -> Option<usize> {
         let slots = self.slots();
         match self.partition[s % slots] {
-            PAD => None,
+            PAD_SLOT => None,
             t => Some((s / slots) * self.grid.tokens() + t as usize),
         }
     }
@@ -790,15 +712,16 @@ fn attend_with_gemms(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::grid::Grid;
 
     #[test]
     fn token_rows_go_into_the_windows_and_back() {
         // 5×9 in 7×7 windows, shifted by 3: 98 slots for 45 tokens.
-        let win = CpuWindows::new(Grid { h: 5, w: 9 }, 7, 3);
+        let win = WindowTables::new(Grid { h: 5, w: 9 }, 7, 3);
         assert!(win.mostly_padded());
         // Swin-T at 256×336: the first stage (64×84 in 70×84) is not, the third (16×21) is.
-        assert!(!CpuWindows::new(Grid { h: 64, w: 84 }, 7, 3).mostly_padded());
-        assert!(CpuWindows::new(Grid { h: 16, w: 21 }, 7, 0).mostly_padded());
+        assert!(!WindowTables::new(Grid { h: 64, w: 84 }, 7, 3).mostly_padded());
+        assert!(WindowTables::new(Grid { h: 16, w: 21 }, 7, 0).mostly_padded());
         let (batch, width) = (2, 3);
         let n = win.grid.tokens();
         let rows: Vec<f32> = (0..batch * n * width).map(|i| i as f32).collect();

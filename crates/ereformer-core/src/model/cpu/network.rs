@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use super::threads;
 
-use super::attention::{window_attention, CpuWindows};
+use super::attention::window_attention;
 use super::gemm::gemm_serial;
 use super::head::{conv3x3_tiled, relu_project_sigmoid, resize_cols, resize_rows, Taps};
 use super::kernels::{
@@ -16,7 +16,7 @@ use super::kernels::{
 use super::params::{Block, Ffn, GrvitParams, Params};
 use super::view::{BlockMut, Mat};
 use crate::model::ereformer::{Ereformer, Stage};
-use crate::model::grid::{scale_grids, Grid};
+use crate::model::grid::{scale_grids, Grid, WindowTables};
 use crate::model::interpolate::bicubic_matrix;
 
 /// Everything that depends on the input size: window tables per scale and shift, the resized
@@ -27,7 +27,7 @@ pub struct CpuResolution {
     pub width: usize,
     pub grids: [Grid; 4],
     /// `[unshifted, shifted]` per scale.
-    pub windows: Vec<[CpuWindows; 2]>,
+    pub windows: Vec<[WindowTables; 2]>,
     /// `P_i` `[N_i, C_i]`.
     pub pos_embeds: Vec<Vec<f32>>,
     pub head_rows: Taps,
@@ -192,7 +192,12 @@ impl CpuNetwork {
         let grids = scale_grids(height, width);
         let windows = grids
             .iter()
-            .map(|&g| [CpuWindows::new(g, ws, 0), CpuWindows::new(g, ws, ws / 2)])
+            .map(|&g| {
+                [
+                    WindowTables::new(g, ws, 0),
+                    WindowTables::new(g, ws, ws / 2),
+                ]
+            })
             .collect();
         let pos_embeds = self
             .p
@@ -468,11 +473,11 @@ impl CpuNetwork {
     }
 
     /// `x + W-MSA(LN1(x))`, then `x + FFN(LN2(x))`, on `ws.x` in place.
-    fn swin_block(&self, blk: &Block, batch: usize, win: &CpuWindows, ws: &mut Workspace) {
+    fn swin_block(&self, blk: &Block, batch: usize, win: &WindowTables, ws: &mut Workspace) {
         let c = blk.dim;
         let s = batch * win.slots();
         if win.mostly_padded() {
-            // On the tokens, then into the windows (see `CpuWindows::mostly_padded`).
+            // On the tokens, then into the windows (see `WindowTables::mostly_padded`).
             let n = batch * win.grid.tokens();
             let t = buf(&mut ws.t, n * c);
             let ln = &blk.norm1;
@@ -500,7 +505,7 @@ impl CpuNetwork {
         blk: &Block,
         batch: usize,
         scale: usize,
-        win: &CpuWindows,
+        win: &WindowTables,
         ws: &mut Workspace,
     ) {
         let c = blk.dim;
@@ -544,7 +549,13 @@ impl CpuNetwork {
     }
 
     /// Window attention on `ws.qkv`, `proj`, un-window and residual-add into `ws.x`.
-    fn attend_and_project(&self, blk: &Block, batch: usize, win: &CpuWindows, ws: &mut Workspace) {
+    fn attend_and_project(
+        &self,
+        blk: &Block,
+        batch: usize,
+        win: &WindowTables,
+        ws: &mut Workspace,
+    ) {
         let c = blk.dim;
         let m = win.window * win.window;
         let s = batch * win.slots();
@@ -892,7 +903,7 @@ thread_local! {
 /// the tile unit's 32-row product blocks (5 windows of 49 slots: 245 of 256 rows), the larger
 /// on a tie. Measured on the Swin-T step at 256×336 on the 2-core Xeon, in-process A/B: about
 /// 0.97× the separate passes on the tile unit and at the AVX-512 level, bit for bit theirs.
-fn fused_window_group(batch: usize, win: &CpuWindows) -> Option<usize> {
+fn fused_window_group(batch: usize, win: &WindowTables) -> Option<usize> {
     let m = win.window * win.window;
     let windows = batch * win.windows;
     let workers = threads::current_num_threads();
@@ -919,7 +930,7 @@ fn fused_window_group(batch: usize, win: &CpuWindows) -> Option<usize> {
 fn window_block_fused(
     blk: &Block,
     batch: usize,
-    win: &CpuWindows,
+    win: &WindowTables,
     x: &mut [f32],
     cross: Option<(&[f32], &super::gemm::Linear, &LnParams)>,
     group: usize,
@@ -1170,7 +1181,7 @@ mod tests {
         let grid = Grid { h: 19, w: 30 };
         let table = values((2 * ws - 1) * (2 * ws - 1) * heads, 40);
         for (shift, cross, group) in [(3, false, 5), (0, false, 2), (3, true, 3), (0, true, 1)] {
-            let win = CpuWindows::new(grid, ws, shift);
+            let win = WindowTables::new(grid, ws, shift);
             let kv = cross.then(|| (linear(c, 2 * c, 30), norm(c, 32)));
             let blk = Block {
                 dim: c,
