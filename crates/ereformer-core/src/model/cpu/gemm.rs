@@ -996,16 +996,22 @@ mod tests {
     fn packed_product_matches_matrixmultiply() {
         // Edges: rows not a multiple of 6 or 48, columns not of 16, one row, long k, few rows
         // and many columns (the panel split), a row sub-range of B.
-        for (m, k, n) in [
-            (100, 96, 288),
-            (13, 40, 96),
-            (7, 384, 64),
-            (1, 5, 32),
-            (53, 7, 21),
-            (5, 3072, 40),
-            (84, 96, 3072),
-            (2, 1, 1),
-        ] {
+        let shapes: &[(usize, usize, usize)] = if cfg!(miri) {
+            // The same edges at sizes an interpreter gets through.
+            &[(53, 7, 21), (13, 4, 96), (1, 5, 32), (2, 1, 1), (50, 2, 40)]
+        } else {
+            &[
+                (100, 96, 288),
+                (13, 40, 96),
+                (7, 384, 64),
+                (1, 5, 32),
+                (53, 7, 21),
+                (5, 3072, 40),
+                (84, 96, 3072),
+                (2, 1, 1),
+            ]
+        };
+        for &(m, k, n) in shapes {
             let a: Vec<f32> = (0..m * k)
                 .map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8)
                 .collect();
@@ -1110,7 +1116,8 @@ mod tests {
         // f32 panels (n = 96) and, at level `amx`, on the tile unit (n = 160); with a row
         // stride wider than the output and ragged row blocks.
         use super::super::kernels::bias_gelu_rows;
-        let (m, k) = (70, 64);
+        // Two row blocks (the second ragged) either way; a short k under Miri.
+        let (m, k) = (70, if cfg!(miri) { 4 } else { 64 });
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i * 13) % 29) as f32 * 0.07 - 1.0)
             .collect();

@@ -56,7 +56,8 @@ pub fn current_num_threads() -> usize {
 }
 
 /// `run(i)` for every `i` in `0..tasks`, spread over the pool; returns when all have run.
-/// A panic in a task is raised again here once every task has finished.
+/// A panic in a task is raised again here: on the pool once every task has finished (they
+/// may borrow the caller's stack), without a pool at once.
 pub fn for_each(tasks: usize, run: impl Fn(usize) + Sync) {
     match pool() {
         Some(pool) if tasks > 1 && !IN_LOOP.get() => pool.run(tasks, &run),
@@ -317,7 +318,7 @@ fn pool() -> Option<&'static Pool> {
 /// there.
 struct FlushSubnormals {
     #[cfg_attr(
-        not(any(target_arch = "x86_64", target_arch = "aarch64")),
+        any(miri, not(any(target_arch = "x86_64", target_arch = "aarch64"))),
         allow(dead_code)
     )]
     saved: u64,
@@ -325,7 +326,8 @@ struct FlushSubnormals {
 
 impl FlushSubnormals {
     fn set() -> Self {
-        #[cfg(target_arch = "x86_64")]
+        // Miri has no floating-point control register to set (nor inline assembly).
+        #[cfg(all(target_arch = "x86_64", not(miri)))]
         {
             const FTZ: u32 = 1 << 15;
             const DAZ: u32 = 1 << 6;
@@ -339,7 +341,7 @@ impl FlushSubnormals {
             }
             Self { saved: csr as u64 }
         }
-        #[cfg(target_arch = "aarch64")]
+        #[cfg(all(target_arch = "aarch64", not(miri)))]
         {
             // FPCR.FZ (bit 24) flushes subnormal inputs and outputs of single-precision ops.
             let fpcr: u64;
@@ -350,14 +352,14 @@ impl FlushSubnormals {
             }
             Self { saved: fpcr }
         }
-        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+        #[cfg(any(miri, not(any(target_arch = "x86_64", target_arch = "aarch64"))))]
         Self { saved: 0 }
     }
 }
 
 impl Drop for FlushSubnormals {
     fn drop(&mut self) {
-        #[cfg(target_arch = "x86_64")]
+        #[cfg(all(target_arch = "x86_64", not(miri)))]
         {
             let csr = self.saved as u32;
             // SAFETY: puts back the MXCSR value read in `set`.
@@ -365,7 +367,7 @@ impl Drop for FlushSubnormals {
                 std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags));
             }
         }
-        #[cfg(target_arch = "aarch64")]
+        #[cfg(all(target_arch = "aarch64", not(miri)))]
         {
             // SAFETY: puts back the FPCR value read in `set`.
             unsafe {
@@ -413,6 +415,10 @@ mod tests {
     use std::sync::atomic::AtomicU32;
 
     #[test]
+    #[cfg_attr(
+        miri,
+        ignore = "Miri has no floating-point control register to flush with"
+    )]
     fn the_pool_flushes_subnormals_and_the_caller_only_inside_install() {
         let tiny = std::hint::black_box(1e-39f32);
         assert!(tiny.is_subnormal());
@@ -489,7 +495,9 @@ mod tests {
         }));
         let payload = caught.expect_err("the panic reaches the caller");
         assert_eq!(payload.downcast_ref::<&str>(), Some(&"task 17 fails"));
-        assert_eq!(ran.into_inner(), 64);
+        // Without a pool (one thread) the loop stops at the failing task.
+        let want = if current_num_threads() > 1 { 64 } else { 18 };
+        assert_eq!(ran.into_inner(), want);
         // The pool still works afterwards.
         let after = AtomicU32::new(0);
         for_each(10, |_| {
