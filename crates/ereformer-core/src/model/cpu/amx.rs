@@ -2,8 +2,8 @@
 //!
 //! Xeons from Sapphire Rapids on have AMX: eight 1 KiB tile registers and a matrix unit whose
 //! `TDPBF16PS` multiplies a 16×32 bf16 tile by a 32×16 one into 16×16 f32 accumulators, 8,192
-//! multiply-adds an instruction. On the 2-core Xeon this was measured on, one core reaches
-//! about 2 TFLOP/s in bf16 against about 130 GFLOP/s of AVX-512 f32 FMAs.
+//! multiply-adds an instruction: an order of magnitude more bf16 work a core than AVX-512 does
+//! in f32 (decisions 0007 and 0013 have the measured rates).
 //!
 //! bf16 keeps 8 of f32's 24 significant bits, so a plain bf16 product would miss the golden
 //! tolerances by three orders of magnitude. Every f32 is instead split into three bf16,
@@ -17,10 +17,10 @@
 //!
 //! and what is left out (`mid·lo`, `lo·mid`, `lo·lo`) is below 2⁻²⁴ relative: f32 rounding.
 //! The tile unit multiplies bf16 exactly and accumulates in f32 with round-to-nearest-even, so
-//! the result is as accurate as an f32 FMA loop (against f64 its error measured 2–5× smaller
-//! than a sequential f32 loop's on the network's shapes). Six products at sixteen times the
-//! FMA rate leave the tile unit about 2.5× ahead of AVX-512 in a loop that stays in L1; on the
-//! network's wide products, fed from L2, it measured 1.1–1.8× ahead.
+//! the result is as accurate as an f32 FMA loop (against f64 its error is smaller than a
+//! sequential f32 loop's on the network's shapes). Six products at sixteen times the FMA rate
+//! still leave the tile unit ahead of AVX-512, by less on the wide products fed from L2 than in
+//! a loop that stays in L1 (decision 0007).
 //!
 //! Layouts (bf16 stored as `u16`):
 //! * weights, [`TilePanels`]: `[panel][chunk][part][16][16][2]`: a panel is 16 output columns
@@ -507,9 +507,9 @@ unsafe fn block_strided(
 /// `x0` (the first 16) and `x1`.
 ///
 /// `VCVTNE2PS2BF16` (AVX512-BF16) rounds 32 values to the nearest bf16, ties to even, and packs
-/// them in one instruction: 1.2× faster than rounding with integer arithmetic, and a 4–5 %
-/// shorter Swin-T step. It reads subnormal inputs as zero; the split of a normal value is
-/// exact.
+/// them in one instruction, faster than rounding with integer arithmetic (decisions 0008,
+/// 0013). It
+/// reads subnormal inputs as zero; the split of a normal value is exact.
 ///
 /// # Safety
 /// The CPU has AVX-512F, AVX-512BW and AVX512-BF16.

@@ -373,7 +373,7 @@ unsafe fn window_heads_d32_avx2(
 /// blocks of 16) and 8 rows × 32 channels (P·V) per register tile, fused multiply-adds, masked
 /// loads at the window's edge. Kᵀ is built with scalar copies: the generic kernel's
 /// compilation for AVX-512 turned that transpose into gathers and its products into separate
-/// multiplies and adds, and ran at about 20 GFLOP/s.
+/// multiplies and adds (decision 0006).
 ///
 /// # Safety
 /// The CPU must have AVX-512 F/VL/DQ, AVX2 and FMA; the slices as for [`window_heads`].

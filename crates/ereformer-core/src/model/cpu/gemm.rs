@@ -78,8 +78,8 @@ pub fn gemm_with(
     a.check();
     b.check();
     // Narrow products (n ≤ 64: the head's 3×3 taps with 32 outputs, GRViT's d×d heads) run
-    // faster in `gemm`'s kernels than in matrixmultiply's (measured 0.75 ms against 2.3 ms on
-    // 2704×96×32); its serial mode is used inside parallel loops.
+    // faster in `gemm`'s kernels than in matrixmultiply's (decision 0013); its serial mode is
+    // used inside parallel loops.
     let backend = if backend == GemmBackend::MatrixMultiply && n <= 64 && k >= 16 {
         GemmBackend::Gemm
     } else {
@@ -207,10 +207,8 @@ pub struct PackedB {
 }
 
 /// Output columns from which a product runs faster on the tile unit: the activations are
-/// split once per product, a cost that the columns share. Measured on the network's shapes
-/// (2-core Xeon), product by product under rayon: 96 columns 0.84–1.02× the AVX-512 kernel's
-/// speed, 192 columns 1.11–1.44×, 288 and more 1.14–1.60×. On the native pool (decision 0009)
-/// moving the 96-wide layers to the tile unit too made the whole Swin-T step 3–6 % shorter.
+/// split once per product, a cost that the columns share: from 96 columns on the whole step
+/// is shorter on the tile unit (decisions 0007, 0009 and 0013 have the per-width figures).
 pub const TILES_MIN_COLS: usize = 96;
 
 #[derive(Debug, Clone)]

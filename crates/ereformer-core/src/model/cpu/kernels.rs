@@ -1,9 +1,12 @@
 //! Element-wise and row kernels of the native CPU path: layer norm, exact (erf) GELU, softmax,
 //! φ = ELU + 1, sigmoid, and their parallel drivers.
 //!
-//! The bodies are plain loops written so that LLVM vectorises them; each public kernel is
-//! compiled three times (baseline x86-64, AVX2+FMA, AVX-512) and picks one by run-time
-//! feature detection ([`super::isa`]), so binaries still run on CPUs without AVX-512.
+//! Most bodies are plain loops written so that LLVM vectorises them, compiled three times
+//! (baseline x86-64, AVX2+FMA, AVX-512) by [`dispatch`]; the layer norm and the GELU have
+//! hand-written AVX-512 versions where the compiler's did not keep the fused multiply-adds.
+//! The level is picked once at run time ([`super::isa`]), so binaries still run on CPUs
+//! without AVX-512. Products' epilogues ([`Epilogue`]) live here too: they are element-wise
+//! passes over one task's block of a product's output.
 
 use super::threads;
 use super::view::BlockMut;
@@ -345,8 +348,9 @@ pub fn bias_gelu_rows(x: BlockMut, b: Option<&[f32]>) {
 
 /// [`bias_gelu_rows`] with AVX-512 intrinsics: [`gelu`] with erf's polynomials evaluated by
 /// fused multiply-adds and its quotient as `p · (1/q)`, the reciprocal from `VRCP14PS` and
-/// one Newton step (about 2⁻²⁸ relative). 20 % faster than the plain loop's compilation, which
-/// keeps Rust's separate multiplies and adds and a `VDIVPS`; as accurate against an f64 GELU
+/// one Newton step (about 2⁻²⁸ relative). Faster than the plain loop's compilation, which
+/// keeps Rust's separate multiplies and adds and a `VDIVPS` (decisions 0010, 0013); as accurate
+/// against an f64 GELU
 /// (`the_gelu_row_matches_an_f64_gelu` runs at the CPU's level).
 ///
 /// # Safety

@@ -901,8 +901,7 @@ thread_local! {
 /// Windows a task of [`window_block_fused`] takes, when the block runs that way (at least
 /// three groups a worker). Among groups of 1–8 windows the one whose slots waste the least of
 /// the tile unit's 32-row product blocks (5 windows of 49 slots: 245 of 256 rows), the larger
-/// on a tie. Measured on the Swin-T step at 256×336 on the 2-core Xeon, in-process A/B: about
-/// 0.97× the separate passes on the tile unit and at the AVX-512 level, bit for bit theirs.
+/// on a tie. The result is the separate passes' bit for bit, in less time (decision 0010).
 fn fused_window_group(batch: usize, win: &WindowTables) -> Option<usize> {
     let m = win.window * win.window;
     let windows = batch * win.windows;
@@ -1028,8 +1027,7 @@ thread_local! {
 /// the task's cache instead of a whole-layer buffer written once and read back.
 ///
 /// Each step is the separate passes' (the same row norm, products, which treat every row
-/// alike, and epilogues), so the result is theirs bit for bit. At the AVX-512 level the
-/// Swin-T step at 256×336 measured 0.968–0.989× the separate passes (2-core Xeon, 5 rounds).
+/// alike, and epilogues), so the result is theirs bit for bit, in less time (decision 0010).
 fn ffn_fused(norm: &LnParams, f: &Ffn, x: &mut [f32], rows: usize, c: usize) {
     let hd = f.fc1.d_out;
     threads::for_each_chunk_mut(&mut x[..rows * c], FFN_GROUP_ROWS * c, |_, xr| {
@@ -1048,8 +1046,8 @@ fn ffn_fused(norm: &LnParams, f: &Ffn, x: &mut [f32], rows: usize, c: usize) {
 }
 
 /// `x ← x + fc2(GELU(fc1(LN(x))))` on `ws.x`: with enough rows as one chain of products a
-/// task, on the tile unit [`super::amx::ffn_rows`] (32 rows a task; [`ffn_fused`] measured
-/// about 1.5 % slower there), else [`ffn_fused`].
+/// task, on the tile unit [`super::amx::ffn_rows`] (32 rows a task; [`ffn_fused`] is slower
+/// there, decision 0010), else [`ffn_fused`].
 fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
     if rows >= FUSED_FFN_ROWS_PER_WORKER * threads::current_num_threads() {
         if let (Some(fc1), Some(fc2)) = (f.fc1.weight.tiles(), f.fc2.weight.tiles()) {

@@ -2,9 +2,9 @@
 //! before they sleep, and whose threads flush subnormal floats to zero.
 //!
 //! **Why not rayon's pool.** A step is a chain of some hundreds of parallel loops, most of
-//! them 0.1–1 ms long, with serial gaps of microseconds between them. Rayon's idle workers go
-//! to sleep after a few rounds of looking for work, and waking one takes 20–90 µs on the
-//! virtual machines this runs on (about 400 context switches per Swin-T step). Here a worker
+//! them short, with serial gaps of microseconds between them. Rayon's idle workers go to sleep
+//! after a few rounds of looking for work, and waking one costs tens of microseconds on the
+//! virtual machines this runs on, hundreds of times a step (decision 0009). Here a worker
 //! that has finished a loop spins on a sequence number for a while ([`SPIN`], then
 //! [`YIELD`] of yielding its core) and only then parks, so the next loop starts on every core
 //! at once. Work is claimed one task at a time from a shared counter, which balances the cores
@@ -13,8 +13,8 @@
 //! **Subnormals.** The network makes subnormal values in ordinary use: GELU of a very negative
 //! input, and the softmax of the shifted-window mask (−100) give values below 1.2·10⁻³⁸. On
 //! Intel CPUs every arithmetic instruction that meets one takes a microcode assist of a
-//! hundred-odd cycles; on a Xeon (Sapphire Rapids class) that made a Swin-T step 1.5–1.9×
-//! slower (490 vs 700–825 ms). With FTZ and DAZ set in MXCSR they are read and written as
+//! hundred-odd cycles, which on a Sapphire Rapids class Xeon made a whole step markedly slower
+//! (decision 0006). With FTZ and DAZ set in MXCSR they are read and written as
 //! zero, which moves no result by more than 10⁻³⁸, far inside the golden tolerances. MXCSR is
 //! per thread: the workers set it once, and [`install`] sets it on the calling thread for the
 //! duration of the call and then restores it, so a program that embeds the crate keeps IEEE
