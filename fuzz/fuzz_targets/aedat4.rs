@@ -8,7 +8,7 @@
 
 use ereformer_core::events::formats::aedat4::Aedat4Stream;
 use ereformer_core::events::formats::EventStream;
-use ereformer_fuzz::{drain_stream, error_text, split_ctrl, PieceReader};
+use ereformer_fuzz::{assert_same_read, drain_stream, split_ctrl, PieceReader};
 
 libfuzzer_sys::fuzz_target!(|input: &[u8]| {
     let (ctrl, data) = split_ctrl(input);
@@ -17,15 +17,7 @@ libfuzzer_sys::fuzz_target!(|input: &[u8]| {
     let pieces =
         Aedat4Stream::from_seekable(PieceReader::new(data, ctrl, true), "fuzz.aedat4", None)
             .map(|mut s| drain_stream(&mut s, u64::MAX));
-    match (whole, pieces) {
-        (Ok(a), Ok(b)) => assert_eq!(a, b, "read in pieces, the file decodes differently"),
-        (Err(a), Err(b)) => assert_eq!(error_text(&a), error_text(&b)),
-        (a, b) => panic!(
-            "whole: {:?}\npieces: {:?}",
-            a.map(|d| d.batches),
-            b.map(|d| d.batches)
-        ),
-    }
+    assert_same_read(whole, pieces);
     // As a stream (no seeking, so no data table), with and without the file length.
     let len = if ctrl & 8 != 0 {
         Some(data.len() as u64)

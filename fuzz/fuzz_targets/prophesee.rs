@@ -9,7 +9,7 @@
 use std::path::Path;
 
 use ereformer_core::events::formats::prophesee::PropheseeStream;
-use ereformer_fuzz::{drain_stream, error_text, split_ctrl, PieceReader};
+use ereformer_fuzz::{assert_same_read, drain_stream, split_ctrl, PieceReader};
 
 libfuzzer_sys::fuzz_target!(|input: &[u8]| {
     let (ctrl, data) = split_ctrl(input);
@@ -17,13 +17,5 @@ libfuzzer_sys::fuzz_target!(|input: &[u8]| {
     let whole = PropheseeStream::new(data, name).map(|mut s| drain_stream(&mut s, u64::MAX));
     let pieces = PropheseeStream::new(PieceReader::new(data, ctrl, true), name)
         .map(|mut s| drain_stream(&mut s, u64::MAX));
-    match (whole, pieces) {
-        (Ok(a), Ok(b)) => assert_eq!(a, b, "read in pieces, the file decodes differently"),
-        (Err(a), Err(b)) => assert_eq!(error_text(&a), error_text(&b)),
-        (a, b) => panic!(
-            "whole: {:?}\npieces: {:?}",
-            a.map(|d| d.batches),
-            b.map(|d| d.batches)
-        ),
-    }
+    assert_same_read(whole, pieces);
 });

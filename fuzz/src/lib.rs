@@ -322,6 +322,20 @@ pub fn error_text(e: &EventsError) -> String {
     format!("{} [{}] @ {:?}", e, e.kind(), e.offset())
 }
 
+/// Panics unless two reads of one file — whole, and through a [`PieceReader`] — gave the same
+/// events, triggers, drops and warnings, or the same error.
+pub fn assert_same_read(whole: Result<Drained, EventsError>, pieces: Result<Drained, EventsError>) {
+    match (whole, pieces) {
+        (Ok(a), Ok(b)) => assert_eq!(a, b, "read in pieces, the file decodes differently"),
+        (Err(a), Err(b)) => assert_eq!(error_text(&a), error_text(&b)),
+        (a, b) => panic!(
+            "whole: {:?}\npieces: {:?}",
+            a.map(|d| d.batches),
+            b.map(|d| d.batches)
+        ),
+    }
+}
+
 /// Whether `EREFORMER_FUZZ_VERBOSE` is set: targets then print what each input decoded to
 /// (for checking that seeds reach the decoders; `fuzz_target input_file` runs one input).
 pub fn verbose() -> bool {
