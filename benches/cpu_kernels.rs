@@ -4,15 +4,36 @@
 use burn::tensor::Device;
 use criterion::{criterion_group, criterion_main, Criterion};
 use ereformer_core::model::cpu::attention::window_attention;
-use ereformer_core::model::cpu::gemm::{gemm_with, packed_gemm, GemmBackend, PackedB};
-use ereformer_core::model::cpu::view::Mat;
+use ereformer_core::model::cpu::gemm::{gemm, packed_gemm, PackedB};
+use ereformer_core::model::cpu::view::{Accumulate, Mat};
 use ereformer_core::model::cpu::{CpuNetwork, Workspace};
-use ereformer_core::model::{Ereformer, Preset};
+use ereformer_core::model::plan::{decoder_scale, BlockId, GrvitNames, HeadNames, Op, Value};
+use ereformer_core::model::{Ereformer, Preset, RecurrentState};
 
 fn data(n: usize) -> Vec<f32> {
     (0..n)
         .map(|i| ((i * 7919) % 1000) as f32 * 1e-3 - 0.5)
         .collect()
+}
+
+/// `C = A·B` by one library call on the calling thread (the libraries' own kernels, to set
+/// beside the pre-packed kernel and the pooled `gemm` the engine uses).
+fn library_serial(name: &str, a: &[f32], b: &[f32], c: &mut [f32], (m, k, n): (usize, usize, usize)) {
+    // SAFETY: `a` is m×k, `b` k×n and `c` m×n, row-major and contiguous (the callers size
+    // them so).
+    unsafe {
+        match name {
+            "matrixmultiply" => matrixmultiply::sgemm(
+                m, k, n, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), n as isize, 1, 0.0,
+                c.as_mut_ptr(), n as isize, 1,
+            ),
+            _ => ::gemm::gemm(
+                m, n, k, c.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, k as isize,
+                b.as_ptr(), 1, n as isize, 1.0, 1.0, false, false, false,
+                ::gemm::Parallelism::None,
+            ),
+        }
+    }
 }
 
 fn gemms(c: &mut Criterion) {
@@ -30,29 +51,16 @@ fn gemms(c: &mut Criterion) {
         let (a, b) = (data(m * k), data(k * n));
         let mut out = vec![0.0; m * n];
         let pb = PackedB::new(&b, k, n);
+        let whole = Accumulate::Overwrite;
         group.bench_function(format!("packed_{m}x{k}x{n}"), |bench| {
-            bench.iter(|| packed_gemm(&a, k, m, &pb, &mut out, n, false))
+            bench.iter(|| packed_gemm(&a, k, m, &pb, &mut out, n, whole))
         });
-        for (name, backend) in [
-            ("matrixmultiply_pool", GemmBackend::MatrixMultiply),
-            (
-                "matrixmultiply_threaded",
-                GemmBackend::MatrixMultiplyThreaded,
-            ),
-            ("gemm", GemmBackend::Gemm),
-        ] {
-            group.bench_function(format!("{name}_{m}x{k}x{n}"), |bench| {
-                bench.iter(|| {
-                    gemm_with(
-                        backend,
-                        Mat::rm(&a, m, k, k),
-                        Mat::rm(&b, k, n, n),
-                        &mut out,
-                        n,
-                        false,
-                        true,
-                    )
-                })
+        group.bench_function(format!("library_pool_{m}x{k}x{n}"), |bench| {
+            bench.iter(|| gemm(Mat::rm(&a, m, k, k), Mat::rm(&b, k, n, n), &mut out, n, whole))
+        });
+        for name in ["matrixmultiply", "gemm"] {
+            group.bench_function(format!("{name}_serial_{m}x{k}x{n}"), |bench| {
+                bench.iter(|| library_serial(name, &a, &b, &mut out, (m, k, n)))
             });
         }
     }
@@ -86,20 +94,68 @@ fn attention(c: &mut Criterion) {
     group.finish();
 }
 
+/// One part of the network at 256×336, as the ops of the step's plan that run it, and the
+/// value it reads (filled with fixed data first).
 fn parts(c: &mut Criterion) {
     let config = Preset::SwinT.config();
     let (model, _) = Ereformer::initialize(&config, 0, &Device::flex()).expect("init");
     let net = CpuNetwork::new(&model);
     drop(model);
-    let res = net.resolution(256, 336);
+    let (h, w) = (256, 336);
+    let res = net.resolution(h, w);
+    let widths = net.widths();
+    let dims = [1, net.in_chans(), h, w];
+    let input = data(dims.iter().product());
+    let mut state = RecurrentState::<Vec<f32>>::zeros(net.state_shapes(1, h, w));
     let mut ws = Workspace::default();
+    let tokens = |scale: usize| res.grids[scale].tokens() * widths[scale];
+    let grvit = |unit: usize| Op::Grvit {
+        unit,
+        names: GrvitNames {
+            attention: String::new(),
+            output: String::new(),
+            state: String::new(),
+        },
+    };
+    let head = Op::Head {
+        names: HeadNames {
+            norm: String::new(),
+            unflatten: String::new(),
+            conv2d0: String::new(),
+            resized: String::new(),
+            depth: String::new(),
+        },
+    };
+    let block = |index: usize| Op::Swin {
+        block: BlockId::Encoder { stage: 0, index },
+        scale: 0,
+    };
+    let mut parts: Vec<(String, Op, Value, usize)> = vec![
+        ("block0".into(), block(0), Value::Running, 0),
+        ("block1".into(), block(1), Value::Running, 0),
+    ];
+    for i in 0..4 {
+        parts.push((format!("grvit{i}"), grvit(i), Value::Feature(i), i));
+    }
+    for stage in 0..3 {
+        parts.push((format!("merge{stage}"), Op::Merge { stage }, Value::Running, stage));
+    }
+    for decoder in 0..3 {
+        let from = decoder_scale(decoder) + 1;
+        parts.push((format!("split{decoder}"), Op::Split { decoder }, Value::Running, from));
+    }
+    parts.push(("head".into(), head, Value::Running, 0));
     let mut group = c.benchmark_group("native_parts_256x336");
     group.sample_size(10);
-    for part in [
-        "block0", "block1", "grvit0", "grvit1", "grvit2", "grvit3", "merge0", "merge1", "merge2",
-        "split0", "split1", "split2", "head0",
-    ] {
-        group.bench_function(part, |b| b.iter(|| net.bench_part(part, &res, &mut ws)));
+    for (name, op, source, scale) in &parts {
+        let values = data(tokens(*scale));
+        let ops = std::slice::from_ref(op);
+        group.bench_function(name.as_str(), |b| {
+            b.iter(|| {
+                ws.set(*source, &values);
+                net.run_part(ops, &input, dims, &mut state, &res, &mut ws)
+            })
+        });
     }
     group.finish();
 }

@@ -3,8 +3,8 @@
 
 use burn::tensor::Device;
 use criterion::{criterion_group, criterion_main, Criterion};
-use ereformer_core::model::cpu::{CpuNetwork, CpuState, Workspace};
-use ereformer_core::model::{Ereformer, Preset};
+use ereformer_core::model::cpu::{CpuNetwork, Workspace};
+use ereformer_core::model::{Ereformer, Preset, RecurrentState};
 
 fn step(c: &mut Criterion) {
     let config = Preset::SwinT.config();
@@ -15,7 +15,7 @@ fn step(c: &mut Criterion) {
     group.sample_size(10);
     for (h, w) in [(224, 224), (256, 336)] {
         let res = net.resolution(h, w);
-        let mut state = CpuState::zeros(&net, 1, h, w);
+        let mut state = RecurrentState::<Vec<f32>>::zeros(net.state_shapes(1, h, w));
         let mut ws = Workspace::default();
         let input: Vec<f32> = (0..3 * h * w).map(|i| (i % 255) as f32 / 255.0).collect();
         group.bench_function(format!("swin_t_{h}x{w}"), |b| {

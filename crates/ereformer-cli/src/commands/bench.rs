@@ -7,10 +7,8 @@ use anyhow::Context;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 use ereformer_core::engine::{BackendPath, Engine, EngineConfig, LoadOptions};
-use ereformer_core::model::cpu::gemm::{
-    gemm as native_gemm, packed_gemm, set_gemm_backend, GemmBackend, PackedB,
-};
-use ereformer_core::model::cpu::view::Mat;
+use ereformer_core::model::cpu::gemm::{gemm as library_gemm, packed_gemm, PackedB};
+use ereformer_core::model::cpu::view::{Accumulate, Mat};
 use ereformer_core::model::flops::{count, GrvitForm};
 use ereformer_core::model::{Ereformer, Preset, Stage, Trace};
 use serde::Serialize;
@@ -49,10 +47,6 @@ pub struct BenchArgs {
     /// Which implementation runs the steps (auto: native kernels on the CPU device).
     #[arg(long, value_enum, default_value_t = PathArg::Auto)]
     pub path: PathArg,
-    /// GEMM library of the native path's products other than linear layers (the linear
-    /// layers always run the pre-packed kernel, or the AMX tile kernel at level `amx`).
-    #[arg(long, value_enum, default_value_t = GemmArg::Matrixmultiply)]
-    pub gemm: GemmArg,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -60,12 +54,6 @@ pub enum PathArg {
     Auto,
     Burn,
     Native,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum GemmArg {
-    Matrixmultiply,
-    Gemm,
 }
 
 #[derive(Debug, Serialize)]
@@ -77,9 +65,6 @@ pub struct BenchReport {
     pub device: String,
     /// `burn` or `native`.
     pub path: String,
-    /// GEMM library of the native path's products other than linear layers (the linear
-    /// layers always run the pre-packed kernel, or the AMX tile kernel at level `amx`).
-    pub gemm: String,
     /// Native path: the instruction-set level its kernels run at (`amx`, `avx512`, `avx2`,
     /// `portable`; detected, capped by `EREFORMER_CPU_ISA`).
     pub cpu_isa: Option<String>,
@@ -93,8 +78,8 @@ pub struct BenchReport {
     /// A 2048³ f32 matmul through the engine's own backend (burn's, or the native path's GEMM),
     /// in the same run.
     pub sgemm_gflops: Option<f64>,
-    /// Native path: the pre-packed kernel's and the library's 2048³ figures (the larger is
-    /// `sgemm_gflops`).
+    /// Native path: the pre-packed kernel's and the GEMM library's (matrixmultiply on the
+    /// native pool) 2048³ figures; the larger is `sgemm_gflops`.
     pub sgemm_packed_gflops: Option<f64>,
     pub sgemm_library_gflops: Option<f64>,
     /// `gflops / sgemm_gflops`.
@@ -154,17 +139,14 @@ pub fn native_sgemm_gflops(n: usize) -> (f64, f64) {
         }
         2.0 * (n as f64).powi(3) / best / 1e9
     };
-    let packed = best(&mut || packed_gemm(&a, n, n, &packed_b, &mut c, n, false));
-    let library =
-        best(&mut || native_gemm(Mat::rm(&a, n, n, n), Mat::rm(&b, n, n, n), &mut c, n, false));
+    let whole = Accumulate::Overwrite;
+    let packed = best(&mut || packed_gemm(&a, n, n, &packed_b, &mut c, n, whole));
+    let (a_view, b_view) = (Mat::rm(&a, n, n, n), Mat::rm(&b, n, n, n));
+    let library = best(&mut || library_gemm(a_view, b_view, &mut c, n, whole));
     (packed, library)
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
-    set_gemm_backend(match args.gemm {
-        GemmArg::Matrixmultiply => GemmBackend::MatrixMultiply,
-        GemmArg::Gemm => GemmBackend::Gemm,
-    });
     let backend_path = match args.path {
         PathArg::Auto => BackendPath::Auto,
         PathArg::Burn => BackendPath::Burn,
@@ -236,7 +218,6 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         batch: args.batch,
         device: args.device.name().to_owned(),
         path: if native { "native" } else { "burn" }.to_owned(),
-        gemm: format!("{:?}", args.gemm).to_lowercase(),
         cpu_isa: native.then(|| ereformer_core::model::cpu::isa::isa().name().to_owned()),
         steps: args.steps,
         median_ms,
@@ -263,14 +244,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
 
 fn print_table(r: &BenchReport) {
     println!(
-        "ereformer bench: {} at {}x{} (batch {}) on {} ({} path, {} GEMM{})",
+        "ereformer bench: {} at {}x{} (batch {}) on {} ({} path{})",
         r.preset,
         r.height,
         r.width,
         r.batch,
         r.device,
         r.path,
-        r.gemm,
         r.cpu_isa
             .as_deref()
             .map(|isa| format!(", {isa} kernels"))
@@ -295,10 +275,7 @@ fn print_table(r: &BenchReport) {
         );
     }
     if let (Some(p), Some(l)) = (r.sgemm_packed_gflops, r.sgemm_library_gflops) {
-        println!(
-            "                 (pre-packed kernel {p:.1}, {} {l:.1})",
-            r.gemm
-        );
+        println!("                 (pre-packed kernel {p:.1}, matrixmultiply {l:.1})");
     }
     if let Some(m) = r.peak_rss_mb {
         println!(

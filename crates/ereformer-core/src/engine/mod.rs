@@ -10,8 +10,9 @@ use serde_json::Value;
 
 use std::sync::OnceLock;
 
-use crate::model::cpu::{CpuNetwork, CpuResolution, CpuState, CpuTrace, Workspace};
-use crate::model::{Ereformer, EreformerConfig, RecurrentState, Resolution, Trace};
+use crate::model::cpu::{CpuNetwork, HostTables, Workspace};
+use crate::model::step::state_shapes;
+use crate::model::{Ereformer, EreformerConfig, RecurrentState, Resolution, TensorTables, Trace};
 use crate::weights::{Checkpoint, WeightsError};
 use burn::module::Module;
 
@@ -52,11 +53,13 @@ pub struct LoadOptions {
     pub overrides: Option<Value>,
 }
 
-/// Which implementation runs a step.
+/// Which backend executes the step's plan ([`crate::model::plan`]): both run the same ops
+/// with the same math; [`Engine::uses_native_path`] says which one a setting picks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum BackendPath {
     /// The native CPU kernels ([`crate::model::cpu`]) on burn's CPU device (`flex`, without
-    /// autodiff), burn everywhere else.
+    /// autodiff), where they are several times faster than burn's own CPU kernels; burn on
+    /// every other device.
     #[default]
     Auto,
     /// Always the burn network (any device; the path for wgpu and training).
@@ -71,17 +74,18 @@ pub struct EngineConfig {
     pub backend_path: BackendPath,
 }
 
-/// The native path's network, per-size tables, carried state and scratch memory.
+/// The native path's network, per-size tables and scratch memory.
 struct NativeRuntime {
     net: CpuNetwork,
-    resolution: Option<CpuResolution>,
+    resolution: Option<Resolution<HostTables>>,
     workspace: Workspace,
 }
 
-/// Where the carried state currently lives.
+/// The carried state, in the storage of the backend that last stepped (burn tensors or host
+/// buffers); it changes storage only when the other backend steps or asks for it.
 enum Carried {
-    Burn(RecurrentState),
-    Native(CpuState),
+    Tensors(RecurrentState),
+    Host(RecurrentState<Vec<f32>>),
 }
 
 /// Scratch-memory figures of the native path (for tests that memory stays flat).
@@ -100,7 +104,7 @@ pub struct Engine {
     config: EreformerConfig,
     device: Device,
     settings: EngineConfig,
-    resolution: Option<Resolution>,
+    resolution: Option<Resolution<TensorTables>>,
     carried: Carried,
     /// The carried state as burn tensors, materialised on demand by [`Engine::state`] when it
     /// lives on the native path.
@@ -122,7 +126,7 @@ impl Engine {
             device,
             settings: EngineConfig::default(),
             resolution: None,
-            carried: Carried::Burn(RecurrentState::default()),
+            carried: Carried::Tensors(RecurrentState::default()),
             state_view: OnceLock::new(),
             native: None,
             state_size: None,
@@ -190,7 +194,7 @@ impl Engine {
     /// Forgets the recurrent state: the next step starts from zeros, like the reference's
     /// `reset_states()`.
     pub fn reset(&mut self) {
-        self.set_carried(Carried::Burn(RecurrentState::default()));
+        self.set_carried(Carried::Tensors(RecurrentState::default()));
         self.state_size = None;
         self.steps = 0;
     }
@@ -248,62 +252,48 @@ impl Engine {
         Ok(())
     }
 
-    /// The carried state as four host buffers `[B, N_i, C_i]` (zeros where none is carried).
+    /// The carried state as four host buffers `[B, N_i, C_i]`.
     fn state_rows(&mut self) -> Result<[Vec<f32>; 4], EngineError> {
-        match &mut self.carried {
-            Carried::Native(state) => Ok(std::mem::take(&mut state.states)),
-            Carried::Burn(state) => {
-                let states = state
-                    .states
-                    .as_ref()
-                    .ok_or_else(|| EngineError::State("no state carried".into()))?;
-                let mut out: [Vec<f32>; 4] = Default::default();
-                for (i, s) in states.iter().enumerate() {
-                    out[i] = s
-                        .to_data()
-                        .convert::<f32>()
-                        .try_into_vec::<f32>()
-                        .map_err(|e| EngineError::State(format!("cannot read state {i}: {e:?}")))?;
-                }
-                Ok(out)
-            }
-        }
+        let host = match &mut self.carried {
+            Carried::Host(state) => std::mem::take(state),
+            Carried::Tensors(state) => state.to_host().map_err(EngineError::State)?,
+        };
+        host.states
+            .ok_or_else(|| EngineError::State("no state carried".into()))
     }
 
     /// Stores host buffers taken by [`Engine::state_rows`] (possibly edited) back where the
     /// state lives.
     fn set_state_rows(&mut self, rows: [Vec<f32>; 4], size: (usize, usize, usize)) {
-        let (b, h, w) = size;
+        let host = RecurrentState { states: Some(rows) };
         let carried = match &self.carried {
-            Carried::Native(_) => Carried::Native(CpuState {
-                batch: b,
-                size: (h, w),
-                states: rows,
-            }),
-            Carried::Burn(_) => {
-                let grids = crate::model::grid::scale_grids(h, w);
-                let mut rows = rows.into_iter();
-                let states = std::array::from_fn(|i| {
-                    let shape = [b, grids[i].tokens(), self.config.width(i)];
-                    let values = rows.next().unwrap_or_default();
-                    Tensor::<3>::from_data(TensorData::new(values, shape), &self.device)
-                });
-                Carried::Burn(RecurrentState {
-                    states: Some(states),
-                })
+            Carried::Host(_) => Carried::Host(host),
+            Carried::Tensors(_) => {
+                let shapes = self.state_shapes(size);
+                match host.to_tensors(shapes, &self.device) {
+                    Ok(state) => Carried::Tensors(state),
+                    // Rows taken from this state always have its shapes; keep them on the host
+                    // rather than lose them.
+                    Err(_) => Carried::Host(host),
+                }
             }
         };
         self.set_carried(carried);
         self.state_size = Some(size);
     }
 
-    /// The carried state (to fork or checkpoint a stream).
+    fn state_shapes(&self, (b, h, w): (usize, usize, usize)) -> [[usize; 3]; 4] {
+        state_shapes(b, h, w, self.config.widths())
+    }
+
+    /// The carried state (to fork or checkpoint a stream), as burn tensors.
     pub fn state(&self) -> &RecurrentState {
         match &self.carried {
-            Carried::Burn(state) => state,
-            Carried::Native(state) => self
-                .state_view
-                .get_or_init(|| native_to_burn(state, &self.config, &self.device)),
+            Carried::Tensors(state) => state,
+            Carried::Host(state) => self.state_view.get_or_init(|| {
+                let shapes = self.state_shapes(self.state_size.unwrap_or((0, 0, 0)));
+                state.to_tensors(shapes, &self.device).unwrap_or_default()
+            }),
         }
     }
 
@@ -353,7 +343,7 @@ impl Engine {
             }
         }
         self.state_size = state.states.as_ref().map(|_| size);
-        self.set_carried(Carried::Burn(state));
+        self.set_carried(Carried::Tensors(state));
         Ok(())
     }
 
@@ -423,87 +413,108 @@ impl Engine {
     ) -> Result<Tensor<4>, EngineError> {
         let dims = input.dims();
         self.prepare(dims)?;
-        let depth = if self.uses_native_path() {
-            self.step_native(input, dims, trace)?
-        } else {
-            let state = match std::mem::replace(
-                &mut self.carried,
-                Carried::Burn(RecurrentState::default()),
-            ) {
-                Carried::Burn(state) => state,
-                Carried::Native(state) => native_to_burn(&state, &self.config, &self.device),
-            };
-            let resolution = self
-                .resolution
-                .as_ref()
-                .ok_or_else(|| EngineError::State("no resolution".into()))?;
-            let (depth, state) = self.burn_model()?.forward(input, &state, resolution, trace);
-            self.set_carried(Carried::Burn(state));
-            depth
+        if self.uses_native_path() {
+            let values = input
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .map_err(|e| EngineError::State(format!("cannot read the input: {e:?}")))?;
+            let depth = self.step_native(&values, dims, trace)?;
+            let [b, _, h, w] = dims;
+            return Ok(Tensor::from_data(
+                TensorData::new(depth, [b, 1, h, w]),
+                &self.device,
+            ));
+        }
+        let state = match std::mem::replace(
+            &mut self.carried,
+            Carried::Tensors(RecurrentState::default()),
+        ) {
+            Carried::Tensors(state) => state,
+            Carried::Host(state) => state
+                .to_tensors(self.state_shapes((dims[0], dims[2], dims[3])), &self.device)
+                .map_err(EngineError::State)?,
         };
-        self.state_size = Some((dims[0], dims[2], dims[3]));
-        self.steps += 1;
+        let resolution = self
+            .resolution
+            .as_ref()
+            .ok_or_else(|| EngineError::State("no resolution".into()))?;
+        let (depth, state) = self.burn_model()?.forward(input, &state, resolution, trace);
+        self.set_carried(Carried::Tensors(state));
+        self.finish_step(dims);
         Ok(depth)
     }
 
+    fn finish_step(&mut self, [b, _, h, w]: [usize; 4]) {
+        self.state_size = Some((b, h, w));
+        self.steps += 1;
+    }
+
+    /// A step on the native path, from host values straight to host values.
     fn step_native(
         &mut self,
-        input: Tensor<4>,
+        input: &[f32],
         dims: [usize; 4],
         trace: Option<&mut Trace>,
-    ) -> Result<Tensor<4>, EngineError> {
+    ) -> Result<Vec<f32>, EngineError> {
         let [b, _, h, w] = dims;
-        let values = input
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .map_err(|e| EngineError::State(format!("cannot read the input: {e:?}")))?;
+        let shapes = self.state_shapes((b, h, w));
+        let mut state = match std::mem::replace(
+            &mut self.carried,
+            Carried::Host(RecurrentState::default()),
+        ) {
+            Carried::Host(state) if state.fits(shapes) => state,
+            Carried::Host(_) => RecurrentState::default(),
+            Carried::Tensors(state) => {
+                let host = state.to_host().map_err(EngineError::State)?;
+                if host.states.is_some() && !host.fits(shapes) {
+                    return Err(EngineError::State(format!(
+                        "the carried state does not have the shapes {shapes:?}"
+                    )));
+                }
+                host
+            }
+        };
         let native = self
             .native
             .as_mut()
             .ok_or_else(|| EngineError::State("no native runtime".into()))?;
-        let mut state =
-            match std::mem::replace(&mut self.carried, Carried::Burn(RecurrentState::default())) {
-                Carried::Native(state) if state.fits(b, h, w) => state,
-                Carried::Native(_) => CpuState::zeros(&native.net, b, h, w),
-                Carried::Burn(state) => burn_to_native(&state, &native.net, b, h, w)?,
-            };
         let resolution = native
             .resolution
             .as_ref()
             .ok_or_else(|| EngineError::State("no resolution".into()))?;
-        let mut cpu_trace = trace.as_ref().map(|t| CpuTrace {
-            record_tensors: t.record_tensors,
-            time_stages: t.time_stages,
-            ..CpuTrace::default()
-        });
         let depth = native.net.forward(
-            &values,
+            input,
             dims,
             &mut state,
             resolution,
             &mut native.workspace,
-            cpu_trace.as_mut(),
+            trace,
         );
-        if let (Some(trace), Some(cpu)) = (trace, cpu_trace) {
-            for (name, (shape, values)) in cpu.tensors {
-                trace.tensors.insert(name, TensorData::new(values, shape));
-            }
-            for (stage, s) in cpu.stage_seconds {
-                *trace.stage_seconds.entry(stage).or_default() += s;
-            }
-        }
-        self.set_carried(Carried::Native(state));
-        Ok(Tensor::from_data(
-            TensorData::new(depth, [b, 1, h, w]),
-            &self.device,
-        ))
+        self.set_carried(Carried::Host(state));
+        self.finish_step(dims);
+        Ok(depth)
     }
 
-    /// [`Engine::step`] on host arrays: `[B, Cin, H, W]` in, `[B, 1, H, W]` out.
+    /// [`Engine::step`] on host arrays: `[B, Cin, H, W]` in, `[B, 1, H, W]` out. On the native
+    /// path the values go to the kernels and back without passing through burn tensors.
     pub fn step_array(&mut self, input: ArrayView4<f32>) -> Result<Array4<f32>, EngineError> {
-        let shape = input.shape().to_vec();
-        let dims = [shape[0], shape[1], shape[2], shape[3]];
+        let &[b, c, h, w] = input.shape() else {
+            unreachable!("a 4-D view has four axes")
+        };
+        let dims = [b, c, h, w];
+        if self.uses_native_path() {
+            self.prepare(dims)?;
+            let depth = match input.as_slice() {
+                Some(values) => self.step_native(values, dims, None)?,
+                None => {
+                    let values: Vec<f32> = input.iter().copied().collect();
+                    self.step_native(&values, dims, None)?
+                }
+            };
+            return Array4::from_shape_vec((b, 1, h, w), depth)
+                .map_err(|e| EngineError::State(e.to_string()));
+        }
         let values: Vec<f32> = input.iter().copied().collect();
         let tensor = Tensor::<4>::from_data(TensorData::new(values, dims), &self.device);
         let depth = self.step(tensor)?;
@@ -528,44 +539,6 @@ impl NativeRuntime {
             workspace: Workspace::default(),
         }
     }
-}
-
-fn native_to_burn(state: &CpuState, config: &EreformerConfig, device: &Device) -> RecurrentState {
-    let grids = crate::model::grid::scale_grids(state.size.0, state.size.1);
-    let states = std::array::from_fn(|i| {
-        let shape = [state.batch, grids[i].tokens(), config.width(i)];
-        Tensor::<3>::from_data(TensorData::new(state.states[i].clone(), shape), device)
-    });
-    RecurrentState {
-        states: Some(states),
-    }
-}
-
-fn burn_to_native(
-    state: &RecurrentState,
-    net: &CpuNetwork,
-    b: usize,
-    h: usize,
-    w: usize,
-) -> Result<CpuState, EngineError> {
-    let mut native = CpuState::zeros(net, b, h, w);
-    if let Some(states) = &state.states {
-        for (i, s) in states.iter().enumerate() {
-            let values = crate::model::snapshot(s)
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .map_err(|e| EngineError::State(format!("cannot read state {i}: {e:?}")))?;
-            if values.len() != native.states[i].len() {
-                return Err(EngineError::State(format!(
-                    "state {i} has {} values, expected {}",
-                    values.len(),
-                    native.states[i].len()
-                )));
-            }
-            native.states[i] = values;
-        }
-    }
-    Ok(native)
 }
 
 /// Copies a tensor back to the host as an ndarray.

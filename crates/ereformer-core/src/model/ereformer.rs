@@ -7,18 +7,21 @@ use std::sync::Arc;
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::nn::LayerNorm;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 
 use super::casc::CrossSwinBlock;
 use super::config::EreformerConfig;
-use super::grid::{scale_grids, Grid, MergeLayout, SplitLayout, WindowLayout};
+use super::grid::{Grid, MergeLayout, SplitLayout, WindowLayout};
 use super::grvit::Grvit;
 use super::head::Head;
 use super::interpolate::BicubicResize;
 use super::patch_embed::PatchEmbed;
 use super::patch_merge::PatchMerging;
 use super::patch_split::PatchSplitting;
+use super::plan::{decoder_scale, record_shape, BlockId, Op, Plan, Value, RESIZED_TRACE_CHANNELS};
 use super::swin::SwinBlock;
+use super::step::{RecurrentState, Resolution};
+use super::trace::Trace;
 use crate::weights::{
     param_id_for, Checkpoint, Init, ParamEntry, ParamLayout, RawTensor, Result, TensorValues,
     WeightLoader, WeightsError,
@@ -69,16 +72,16 @@ pub struct Ereformer {
     /// The checkpoint keys the network was built from, to write it back ([`Ereformer::export`]).
     #[module(skip)]
     pub keys: Arc<[ParamEntry]>,
+    /// The step both backends execute ([`super::plan`]).
+    #[module(skip)]
+    pub plan: Arc<Plan>,
 }
 
-/// Everything that depends on the input size but not on the step: window layouts and masks,
-/// merge/split gathers, the resized position embeddings and the head's resize matrices
-/// (architecture §5, §11.3). Built once per size by [`Ereformer::resolution`].
+/// The burn backend's tables for one input size (architecture §5, §11.3): window layouts and
+/// masks, merge and split gathers, the resized position embeddings, the head's resize
+/// matrices. Built by [`Ereformer::resolution`].
 #[derive(Debug, Clone)]
-pub struct Resolution {
-    pub height: usize,
-    pub width: usize,
-    pub grids: [Grid; 4],
+pub struct TensorTables {
     /// `[unshifted, shifted]` per scale.
     windows: Vec<[WindowLayout; 2]>,
     merges: Vec<MergeLayout>,
@@ -89,95 +92,9 @@ pub struct Resolution {
     head_resize: BicubicResize,
 }
 
-impl Resolution {
+impl TensorTables {
     fn window(&self, scale: usize, shifted: bool) -> &WindowLayout {
         &self.windows[scale][shifted as usize]
-    }
-}
-
-/// The four recurrent states `[s'_0, …, s'_3]`, each `[B, N_i, C_i]` (architecture §6.3).
-#[derive(Debug, Clone, Default)]
-pub struct RecurrentState {
-    pub states: Option<[Tensor<3>; 4]>,
-}
-
-/// The parts of a step, as the reference's FLOP table splits them (architecture §16).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Stage {
-    Encoder,
-    Grvit,
-    Decoder,
-    Head,
-}
-
-/// What a step records besides its result: named intermediate tensors (parity tests,
-/// debugging; names follow `shared/golden/README.md` without the `step{t}.` prefix) and the
-/// time spent in each [`Stage`] (benchmarks; the device is synchronised at stage ends).
-#[derive(Debug)]
-pub struct Trace {
-    pub record_tensors: bool,
-    pub time_stages: bool,
-    pub tensors: BTreeMap<String, TensorData>,
-    pub stage_seconds: BTreeMap<Stage, f64>,
-    stage_start: Option<std::time::Instant>,
-}
-
-impl Default for Trace {
-    fn default() -> Self {
-        Self::tensors()
-    }
-}
-
-impl Trace {
-    /// Records every named intermediate.
-    pub fn tensors() -> Self {
-        Self {
-            record_tensors: true,
-            time_stages: false,
-            tensors: BTreeMap::new(),
-            stage_seconds: BTreeMap::new(),
-            stage_start: None,
-        }
-    }
-
-    /// Times the stages only.
-    pub fn timing() -> Self {
-        Self {
-            record_tensors: false,
-            time_stages: true,
-            ..Self::tensors()
-        }
-    }
-
-    fn record<const D: usize>(trace: &mut Option<&mut Trace>, name: &str, tensor: &Tensor<D>) {
-        if let Some(trace) = trace.as_deref_mut() {
-            if trace.record_tensors {
-                trace
-                    .tensors
-                    .insert(name.to_owned(), super::snapshot(tensor));
-            }
-        }
-    }
-
-    fn begin(trace: &mut Option<&mut Trace>) {
-        if let Some(trace) = trace.as_deref_mut() {
-            if trace.time_stages {
-                trace.stage_start = Some(std::time::Instant::now());
-            }
-        }
-    }
-
-    /// Ends `stage` once the device has finished the work queued for it.
-    fn end(trace: &mut Option<&mut Trace>, stage: Stage, device: &Device) {
-        if let Some(trace) = trace.as_deref_mut() {
-            if let (true, Some(start)) = (trace.time_stages, trace.stage_start) {
-                let _ = device.sync();
-                let now = std::time::Instant::now();
-                *trace.stage_seconds.entry(stage).or_default() += (now - start).as_secs_f64();
-                trace.stage_start = Some(now);
-            }
-        }
     }
 }
 
@@ -224,24 +141,27 @@ impl Ereformer {
         let ws = config.window_size;
         let heads = config.num_heads;
         let c = config.widths();
+        let plan = Plan::new(config.depths);
+        // A Swin block of width `c[scale]` under its checkpoint key, shifted as its id says.
+        let swin = |block: BlockId, scale: usize, ffn_hidden: usize| {
+            SwinBlock::load(
+                &vb.pp(block.key()),
+                c[scale],
+                heads[scale],
+                ws,
+                ffn_hidden,
+                block.shifted(),
+            )
+        };
         let enc = vb.pp("SwinTransformer");
         let stages = (0..4)
-            .map(|i| {
-                let stage = enc.pp("stages").pp(i.to_string());
-                let blocks = (0..config.depths[i])
-                    .map(|j| {
-                        SwinBlock::load(
-                            &stage.pp("blocks").pp(j.to_string()),
-                            c[i],
-                            heads[i],
-                            ws,
-                            4 * c[i],
-                            j % 2 == 1,
-                        )
-                    })
+            .map(|stage| {
+                let blocks = (0..config.depths[stage])
+                    .map(|index| swin(BlockId::Encoder { stage, index }, stage, 4 * c[stage]))
                     .collect::<Result<Vec<_>>>()?;
-                let downsample = if i < 3 {
-                    Some(PatchMerging::load(&stage.pp("downsample"), c[i])?)
+                let downsample = if stage < 3 {
+                    let prefix = enc.pp("stages").pp(stage.to_string()).pp("downsample");
+                    Some(PatchMerging::load(&prefix, c[stage])?)
                 } else {
                     None
                 };
@@ -269,50 +189,37 @@ impl Ereformer {
         let grvits = (0..4)
             .map(|i| Grvit::load(&vb.pp(format!("GRViT_{i}")), c[i], heads[i]))
             .collect::<Result<Vec<_>>>()?;
-        let bottleneck = |name: &str, shifted: bool| {
-            SwinBlock::load(&vb.pp(name), c[3], heads[3], ws, 2 * c[3], shifted)
-        };
-        let resblocks = vec![
-            bottleneck("resblock_0", false)?,
-            bottleneck("resblock_1", true)?,
-        ];
-        let decoder1 = vec![
-            bottleneck("decoder1_block0", false)?,
-            bottleneck("decoder1_block1", true)?,
-        ];
+        // The bottleneck's and the first decoder's blocks at 1/32 have an FFN of twice the width.
+        let resblocks = (0..2)
+            .map(|j| swin(BlockId::Bottleneck(j), 3, 2 * c[3]))
+            .collect::<Result<Vec<_>>>()?;
+        let decoder1 = (0..2)
+            .map(|j| swin(BlockId::Decoder1(j), 3, 2 * c[3]))
+            .collect::<Result<Vec<_>>>()?;
         let decoders = (0..3)
-            .map(|k| {
-                // k = 0 works at scale 2 (1/16) with decoder2_*, … k = 2 at scale 0 with decoder4_*.
-                let scale = 2 - k;
-                let (dim, nh) = (c[scale], heads[scale]);
-                let name = k + 2;
+            .map(|decoder| {
+                let scale = decoder_scale(decoder);
                 Ok(DecoderScale {
                     split: PatchSplitting::load(
-                        &vb.pp(format!("PatchSplitting{}", k + 1)),
+                        &vb.pp(format!("PatchSplitting{}", decoder + 1)),
                         c[scale + 1],
-                        dim,
+                        c[scale],
                     )?,
                     queries: (0..2)
-                        .map(|j| {
+                        .map(|index| {
+                            let block = BlockId::Query { decoder, index };
                             CrossSwinBlock::load(
-                                &vb.pp(format!("decoder{name}_query{j}")),
-                                dim,
-                                nh,
+                                &vb.pp(block.key()),
+                                c[scale],
+                                heads[scale],
                                 ws,
-                                j == 1,
+                                block.shifted(),
                             )
                         })
                         .collect::<Result<Vec<_>>>()?,
                     blocks: (0..2)
-                        .map(|j| {
-                            SwinBlock::load(
-                                &vb.pp(format!("decoder{name}_block{j}")),
-                                dim,
-                                nh,
-                                ws,
-                                4 * dim,
-                                j == 1,
-                            )
+                        .map(|index| {
+                            swin(BlockId::Decoder { decoder, index }, scale, 4 * c[scale])
                         })
                         .collect::<Result<Vec<_>>>()?,
                 })
@@ -328,7 +235,29 @@ impl Ereformer {
             head: Head::load(vb, c[0])?,
             window: ws,
             keys: vb.built().into(),
+            plan: Arc::new(plan),
         })
+    }
+
+    /// The Swin block `id` names.
+    fn swin_block(&self, id: BlockId) -> &SwinBlock {
+        match id {
+            BlockId::Encoder { stage, index } => &self.swin_transformer.stages[stage].blocks[index],
+            BlockId::Bottleneck(j) => &self.resblocks[j],
+            BlockId::Decoder1(j) => &self.decoder1[j],
+            BlockId::Decoder { decoder, index } => &self.decoders[decoder].blocks[index],
+            BlockId::Query { decoder, index } => {
+                unreachable!("decoder{}_query{index} is a CASC block", decoder + 2)
+            }
+        }
+    }
+
+    /// The CASC block `id` names.
+    fn cross_block(&self, id: BlockId) -> &CrossSwinBlock {
+        match id {
+            BlockId::Query { decoder, index } => &self.decoders[decoder].queries[index],
+            other => unreachable!("{} is not a CASC block", other.key()),
+        }
     }
 
     /// The current parameters under the reference's keys (architecture §12), index buffers
@@ -399,165 +328,219 @@ impl Ereformer {
         }
     }
 
+    /// Token widths `C_0..C_3` of the four scales.
+    pub fn widths(&self) -> [usize; 4] {
+        let c0 = self.swin_transformer.patch_embed.projection.weight.dims()[0];
+        [c0, 2 * c0, 4 * c0, 8 * c0]
+    }
+
     /// Input channels the network was built for.
     pub fn in_chans(&self) -> usize {
         self.swin_transformer.patch_embed.projection.weight.dims()[1]
     }
 
     /// Precomputes what depends on the input size (any H, W ≥ 1; architecture §11).
-    pub fn resolution(&self, height: usize, width: usize) -> Resolution {
+    pub fn resolution(&self, height: usize, width: usize) -> Resolution<TensorTables> {
         let device = self.head.norm.gamma.val().device();
-        let grids = scale_grids(height, width);
-        let windows = grids
-            .iter()
-            .map(|&g| {
-                [
-                    WindowLayout::new(g, self.window, 0, &device),
-                    WindowLayout::new(g, self.window, self.window / 2, &device),
-                ]
-            })
-            .collect();
-        let merges = grids[..3]
-            .iter()
-            .map(|&g| MergeLayout::new(g, &device))
-            .collect();
-        let splits = (0..3)
-            .map(|k| SplitLayout::new(grids[3 - k], grids[2 - k], &device))
-            .collect();
-        let pos_embeds = self
-            .pos_embeds
-            .iter()
-            .zip(grids)
-            .map(|(p, g)| resize_pos_embed(p.val(), g, &device))
-            .collect();
-        let head_resize =
-            BicubicResize::new((grids[0].h, grids[0].w), (height, width), true, &device);
-        Resolution {
-            height,
-            width,
-            grids,
-            windows,
-            merges,
-            splits,
-            pos_embeds,
-            head_resize,
-        }
+        Resolution::new(height, width, |grids| {
+            let windows = grids
+                .iter()
+                .map(|&g| {
+                    [
+                        WindowLayout::new(g, self.window, 0, &device),
+                        WindowLayout::new(g, self.window, self.window / 2, &device),
+                    ]
+                })
+                .collect();
+            let merges = grids[..3]
+                .iter()
+                .map(|&g| MergeLayout::new(g, &device))
+                .collect();
+            let splits = (0..3)
+                .map(|k| SplitLayout::new(grids[3 - k], grids[2 - k], &device))
+                .collect();
+            let pos_embeds = self
+                .pos_embeds
+                .iter()
+                .zip(grids)
+                .map(|(p, g)| resize_pos_embed(p.val(), g, &device))
+                .collect();
+            let head_resize =
+                BicubicResize::new((grids[0].h, grids[0].w), (height, width), true, &device);
+            TensorTables {
+                windows,
+                merges,
+                splits,
+                pos_embeds,
+                head_resize,
+            }
+        })
     }
 
     /// One step: `input [B, Cin, H, W]` with the states of the previous step (None after a
-    /// reset) → normalised log depth `[B, 1, H, W]` in (0, 1) and the new states.
+    /// reset) → normalised log depth `[B, 1, H, W]` in (0, 1) and the new states. Executes
+    /// [`Ereformer::plan`] op by op.
     pub fn forward(
         &self,
         input: Tensor<4>,
         state: &RecurrentState,
-        res: &Resolution,
+        res: &Resolution<TensorTables>,
         mut trace: Option<&mut Trace>,
     ) -> (Tensor<4>, RecurrentState) {
         let t = &mut trace;
+        let tables = &res.tables;
         let device = input.device();
+        let dims = input.dims();
+        let widths = self.widths();
+        let mut values = StepValues {
+            input: Some(input),
+            previous: match &state.states {
+                Some(s) => s.clone().map(Some),
+                None => [None, None, None, None],
+            },
+            ..StepValues::default()
+        };
         Trace::begin(t);
-        if t.is_some() {
-            for (i, p) in res.pos_embeds.iter().enumerate() {
-                Trace::record(t, &format!("pos_embed_{i}.resized"), p);
+        for op in &self.plan.ops {
+            match op {
+                Op::PatchEmbed => {
+                    let input = values.input.take().expect("the plan embeds the input once");
+                    values.running = Some(self.swin_transformer.patch_embed.forward(input));
+                }
+                Op::Swin { block, scale } => {
+                    let x = values.take(Value::Running);
+                    let window = tables.window(*scale, block.shifted());
+                    values.running = Some(self.swin_block(*block).forward(x, window));
+                }
+                Op::Cross { block, scale } => {
+                    let q = values.take(Value::Running);
+                    let kv = values.get(Value::Recurrent(*scale)).clone();
+                    let window = tables.window(*scale, block.shifted());
+                    values.running = Some(self.cross_block(*block).forward(q, kv, window));
+                }
+                Op::StageNorm { stage } => {
+                    let x = values.get(Value::Running).clone();
+                    values.features[*stage] =
+                        Some(self.swin_transformer.norms[*stage].forward(x));
+                }
+                Op::Merge { stage } => {
+                    let merge = self.swin_transformer.stages[*stage]
+                        .downsample
+                        .as_ref()
+                        .expect("stages 0–2 merge");
+                    let x = values.take(Value::Running);
+                    values.running = Some(merge.forward(x, &tables.merges[*stage]));
+                }
+                Op::Grvit { unit, names } => {
+                    let i = *unit;
+                    let f = values.take(Value::Feature(i));
+                    let o = self.grvits[i].forward(f, values.previous[i].take(), &tables.pos_embeds[i]);
+                    Trace::record(t, &names.attention, || super::snapshot(&o.attn));
+                    Trace::record(t, &names.output, || super::snapshot(&o.out));
+                    Trace::record(t, &names.state, || super::snapshot(&o.state));
+                    values.recurrent[i] = Some(o.out);
+                    values.next[i] = Some(o.state);
+                }
+                Op::Copy { from, to, .. } => {
+                    let x = values.get(*from).clone();
+                    *values.slot(*to) = Some(x);
+                }
+                Op::Add { to, from, .. } => {
+                    let other = values.get(*from).clone();
+                    let x = values.take(*to);
+                    *values.slot(*to) = Some(x + other);
+                }
+                Op::Split { decoder } => {
+                    let y = values.take(Value::Running);
+                    let split = &self.decoders[*decoder].split;
+                    values.upsampled = Some(split.forward(y, &tables.splits[*decoder]));
+                }
+                Op::Head { names } => {
+                    let y = values.take(Value::Running);
+                    let head = self.head.forward(y, res.grids[0], &tables.head_resize);
+                    Trace::record(t, &names.norm, || super::snapshot(&head.norm));
+                    Trace::record(t, &names.unflatten, || super::snapshot(&head.unflatten));
+                    Trace::record(t, &names.conv2d0, || super::snapshot(&head.conv2d0));
+                    Trace::record(t, &names.resized, || {
+                        let [b, c, h, w] = head.resized.dims();
+                        let kept = RESIZED_TRACE_CHANNELS.min(c);
+                        super::snapshot(&head.resized.clone().slice([0..b, 0..kept, 0..h, 0..w]))
+                    });
+                    Trace::record(t, &names.depth, || super::snapshot(&head.depth));
+                    values.depth = Some(head.depth);
+                }
+                Op::Record { name, value, scale } => {
+                    if Trace::wants_tensors(t) {
+                        let data = match value {
+                            Value::Input => super::snapshot(
+                                values.input.as_ref().expect("the input is recorded first"),
+                            ),
+                            Value::PositionEmbedding(i) => super::snapshot(&tables.pos_embeds[*i]),
+                            other => super::snapshot(values.get(*other)),
+                        };
+                        debug_assert_eq!(
+                            data.shape().to_vec(),
+                            record_shape(*value, *scale, dims, &res.grids, widths),
+                            "{name}"
+                        );
+                        Trace::record(t, name, || data);
+                    }
+                }
+                Op::EndStage(stage) => Trace::end(t, *stage, || {
+                    let _ = device.sync();
+                }),
             }
-            Trace::record(t, "input", &input);
         }
-        let enc = &self.swin_transformer;
-        let mut x = enc.patch_embed.forward(input);
-        Trace::record(t, "encoder.patch_embed", &x);
-        let mut features = Vec::with_capacity(4);
-        for (i, stage) in enc.stages.iter().enumerate() {
-            for block in &stage.blocks {
-                x = block.forward(x, res.window(i, block.shifted));
-            }
-            Trace::record(t, &format!("encoder.stage{i}.raw"), &x);
-            let f = enc.norms[i].forward(x.clone());
-            Trace::record(t, &format!("encoder.stage{i}"), &f);
-            features.push(f);
-            if let Some(merge) = &stage.downsample {
-                x = merge.forward(x, &res.merges[i]);
-                Trace::record(t, &format!("encoder.stage{i}.down"), &x);
-            }
-        }
-
-        Trace::end(t, Stage::Encoder, &device);
-
-        let previous: [Option<Tensor<3>>; 4] = match &state.states {
-            Some(s) => s.clone().map(Some),
-            None => [None, None, None, None],
-        };
-        let mut g = Vec::with_capacity(4);
-        let mut next = Vec::with_capacity(4);
-        for (i, (f, s)) in features.into_iter().zip(previous).enumerate() {
-            let o = self.grvits[i].forward(f, s, &res.pos_embeds[i]);
-            Trace::record(t, &format!("GRViT_{i}.attn"), &o.attn);
-            Trace::record(t, &format!("GRViT_{i}.out"), &o.out);
-            Trace::record(t, &format!("GRViT_{i}.state"), &o.state);
-            g.push(o.out);
-            next.push(o.state);
-        }
-
-        Trace::end(t, Stage::Grvit, &device);
-
-        let g3 = g[3].clone();
-        let mut r = g3.clone();
-        for (j, block) in self.resblocks.iter().enumerate() {
-            r = block.forward(r, res.window(3, block.shifted));
-            Trace::record(t, &format!("resblock_{j}"), &r);
-        }
-        let mut y = r + g3;
-        Trace::record(t, "fuse_stage4", &y);
-        for (j, block) in self.decoder1.iter().enumerate() {
-            y = block.forward(y, res.window(3, block.shifted));
-            Trace::record(t, &format!("decoder1_block{j}"), &y);
-        }
-        for (k, dec) in self.decoders.iter().enumerate() {
-            let scale = 2 - k;
-            let name = k + 2;
-            let u = dec.split.forward(y, &res.splits[k]);
-            Trace::record(t, &format!("PatchSplitting{}", k + 1), &u);
-            let mut q = u.clone();
-            for (j, block) in dec.queries.iter().enumerate() {
-                q = block.forward(q, g[scale].clone(), res.window(scale, block.shifted));
-                Trace::record(t, &format!("decoder{name}_query{j}"), &q);
-            }
-            y = u + q;
-            Trace::record(t, &format!("fuse_stage{}", scale + 1), &y);
-            for (j, block) in dec.blocks.iter().enumerate() {
-                y = block.forward(y, res.window(scale, block.shifted));
-                Trace::record(t, &format!("decoder{name}_block{j}"), &y);
-            }
-        }
-
-        Trace::end(t, Stage::Decoder, &device);
-
-        let head = self.head.forward(y, res.grids[0], &res.head_resize);
-        Trace::end(t, Stage::Head, &device);
-        if t.is_some() {
-            Trace::record(t, "norm", &head.norm);
-            Trace::record(t, "unflatten", &head.unflatten);
-            Trace::record(t, "conv2d0", &head.conv2d0);
-            let [b, _, h, w] = head.resized.dims();
-            Trace::record(
-                t,
-                "resized.ch0to7",
-                &head
-                    .resized
-                    .clone()
-                    .slice([0..b, 0..8.min(head.resized.dims()[1]), 0..h, 0..w]),
-            );
-            Trace::record(t, "depth", &head.depth);
-        }
-        let states: [Tensor<3>; 4] = match next.try_into() {
-            Ok(s) => s,
-            Err(_) => unreachable!("four GRViT units always give four states"),
-        };
+        let depth = values.depth.expect("the plan ends with the head");
+        let states = values
+            .next
+            .map(|s| s.expect("every GRViT unit gives its next state"));
         (
-            head.depth,
+            depth,
             RecurrentState {
                 states: Some(states),
             },
         )
+    }
+}
+
+/// The tensors a burn step holds between the ops of its plan.
+#[derive(Default)]
+struct StepValues {
+    input: Option<Tensor<4>>,
+    running: Option<Tensor<3>>,
+    features: [Option<Tensor<3>>; 4],
+    recurrent: [Option<Tensor<3>>; 4],
+    upsampled: Option<Tensor<3>>,
+    /// The carried states, each taken by its GRViT unit.
+    previous: [Option<Tensor<3>>; 4],
+    next: [Option<Tensor<3>>; 4],
+    depth: Option<Tensor<4>>,
+}
+
+impl StepValues {
+    fn slot(&mut self, value: Value) -> &mut Option<Tensor<3>> {
+        match value {
+            Value::Running => &mut self.running,
+            Value::Feature(i) => &mut self.features[i],
+            Value::Recurrent(i) => &mut self.recurrent[i],
+            Value::Upsampled => &mut self.upsampled,
+            Value::Input | Value::PositionEmbedding(_) => {
+                unreachable!("{value:?} is not a token value the plan writes")
+            }
+        }
+    }
+
+    fn get(&mut self, value: Value) -> &Tensor<3> {
+        self.slot(value)
+            .as_ref()
+            .unwrap_or_else(|| unreachable!("the plan reads {value:?} before writing it"))
+    }
+
+    fn take(&mut self, value: Value) -> Tensor<3> {
+        self.slot(value)
+            .take()
+            .unwrap_or_else(|| unreachable!("the plan reads {value:?} before writing it"))
     }
 }
 

@@ -16,10 +16,16 @@ pub mod interpolate;
 pub mod patch_embed;
 pub mod patch_merge;
 pub mod patch_split;
+pub mod plan;
+pub mod step;
 pub mod swin;
+pub mod trace;
 
 pub use config::{EreformerConfig, Preset};
-pub use ereformer::{Ereformer, RecurrentState, Resolution, Stage, Trace};
+pub use ereformer::{Ereformer, TensorTables};
+pub use step::{RecurrentState, Resolution};
+pub use plan::Plan;
+pub use trace::{Stage, Trace};
 
 /// The values of a tensor that stays in use, read through a fresh copy.
 ///

@@ -42,7 +42,8 @@
 
 use super::isa::tile_unit_available;
 use super::kernels::Epilogue;
-use super::threads::for_each_task;
+use super::threads::{for_each_task, Workers};
+use super::view::Accumulate;
 use super::view::BlockMut;
 use std::cell::RefCell;
 
@@ -725,9 +726,9 @@ pub fn gemm_rows(
     len: usize,
     c: &mut [f32],
     ldc: usize,
-    accumulate: bool,
+    accumulate: Accumulate,
     epilogue: Epilogue,
-    threads: bool,
+    workers: Workers,
 ) {
     assert!(
         tile_unit_available(),
@@ -770,14 +771,14 @@ pub fn gemm_rows(
                         group,
                         cptr.at(r0 * ldc),
                         ldc,
-                        accumulate,
+                        accumulate.adds(),
                         epilogue,
                         &mut packed.borrow_mut(),
                     )
                 }
             });
         };
-        for_each_task(threads, 2 * m * n * len, row_blocks, pairs, 1, run);
+        for_each_task(workers, 2 * m * n * len, row_blocks, pairs, 1, run);
     }
     #[cfg(not(target_arch = "x86_64"))]
     unreachable!("AMX is x86-64 only");
@@ -868,7 +869,7 @@ pub fn ffn_rows(
     first: Epilogue,
     fc2: &TilePanels,
     second: Epilogue,
-    threads: bool,
+    workers: Workers,
 ) {
     assert!(
         tile_unit_available(),
@@ -945,7 +946,7 @@ pub fn ffn_rows(
             });
         };
         let blocks = m.div_ceil(ROWS);
-        if threads && blocks > 1 {
+        if workers == Workers::Pool && blocks > 1 {
             super::threads::for_each(blocks, run);
         } else {
             (0..blocks).for_each(run);
@@ -1198,9 +1199,9 @@ mod tests {
             len,
             &mut got,
             n,
-            accumulate,
+            if accumulate { Accumulate::Add } else { Accumulate::Overwrite },
             Epilogue::None,
-            true,
+            Workers::Pool,
         );
         for r in 0..m {
             for j in 0..n {
@@ -1294,14 +1295,13 @@ mod tests {
                 c,
                 &mut hidden,
                 hd,
-                false,
+                Accumulate::Overwrite,
                 first,
-                true,
+                Workers::Pool,
             );
-            gemm_rows(
-                &hidden, hd, m, &fc2, 0, hd, &mut want, c, true, second, true,
-            );
-            for threads in [true, false] {
+            let (add, pool) = (Accumulate::Add, Workers::Pool);
+            gemm_rows(&hidden, hd, m, &fc2, 0, hd, &mut want, c, add, second, pool);
+            for threads in [Workers::Pool, Workers::Caller] {
                 let mut got = x.clone();
                 ffn_rows(&mut got, m, norm, &fc1, first, &fc2, second, threads);
                 let same = got
@@ -1310,7 +1310,7 @@ mod tests {
                     .all(|(g, w)| g.to_bits() == w.to_bits());
                 assert!(
                     same,
-                    "{m} rows of {c} → {hd}, biases {biases}, threads {threads}"
+                    "{m} rows of {c} → {hd}, biases {biases}, {threads:?}"
                 );
                 assert_ne!(got, x, "the FFN added nothing");
             }

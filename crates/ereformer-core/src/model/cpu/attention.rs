@@ -7,7 +7,7 @@ use super::threads;
 
 use super::gemm::gemm_serial;
 use super::kernels::{layer_norm_row, softmax_in_place, softmax_row, LnParams};
-use super::view::Mat;
+use super::view::{Accumulate, Mat};
 use crate::model::grid::{relative_position_index, WindowTables, PAD_SLOT};
 
 /// The native kernels' gathers and scatters over a partition's tables.
@@ -688,7 +688,7 @@ fn attend_with_gemms(
         for h in 0..heads {
             let q = Mat::rm(&base[h * d..], m, d, rs);
             let kt = Mat::tr(&base[c + h * d..], d, m, rs);
-            gemm_serial(q, kt, logits, m, false);
+            gemm_serial(q, kt, logits, m, Accumulate::Overwrite);
             let bh = &bias[h * m * m..(h + 1) * m * m];
             match mask {
                 Some(mk) => {
@@ -704,7 +704,8 @@ fn attend_with_gemms(
             }
             logits.chunks_mut(m).for_each(softmax_row);
             let v = Mat::rm(&base[2 * c + h * d..], m, d, rs);
-            gemm_serial(Mat::rm(logits, m, m, m), v, &mut o[h * d..], c, false);
+            let p = Mat::rm(logits, m, m, m);
+            gemm_serial(p, v, &mut o[h * d..], c, Accumulate::Overwrite);
         }
     });
 }

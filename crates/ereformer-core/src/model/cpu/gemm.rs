@@ -1,74 +1,64 @@
 //! Matrix multiplies for the native CPU path.
 //!
-//! Every product of the network is `C = A·B (+ C)` on row-major f32 buffers with arbitrary
-//! strides. Two libraries are wired in and selectable at run time ([`set_gemm_backend`]) so
-//! they can be compared on the network's real shapes (`benches/cpu_kernels.rs`): bluss'
-//! `matrixmultiply` and sarah-quinones' `gemm`, both called serially and parallelised here
-//! over row or column blocks on the native path's pool (or, for `matrixmultiply`, by its own
-//! thread tree when built with the `matmul-threading` feature). Both pick AVX-512 / AVX2+FMA
-//! kernels by run-time detection, so the binary runs on any x86-64.
-
-use std::sync::atomic::{AtomicU8, Ordering};
+//! Every product of the network is `C = A·B (+ C)` on row-major f32 buffers with strides.
+//! The layers' products use [`packed_gemm_rows`]: weights packed once at load time, our own
+//! micro-kernels (or the tile unit's, [`super::amx`]). Products of two activations (attention
+//! logits, GRViT's `φ(k)ᵀ v`) go through a library, [`gemm_serial`]: bluss' `matrixmultiply`,
+//! or for narrow outputs sarah-quinones' `gemm`, whose kernels are faster there (decision
+//! 0013). Both libraries pick AVX-512 / AVX2+FMA kernels by run-time detection.
 
 use super::isa::{isa, Isa};
 use super::kernels::Epilogue;
-use super::threads::{self, for_each_task, SharedMut};
-use super::view::{BlockMut, Mat};
+use super::threads::{self, for_each_task, SharedMut, Workers};
+use super::view::{Accumulate, BlockMut, Mat};
 
-/// Which library runs the large products.
+/// Which library runs a product of two activations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum GemmBackend {
-    /// `matrixmultiply`, threaded over row blocks (each block one serial call).
+enum Library {
     MatrixMultiply,
-    /// `matrixmultiply` with its own thread tree.
-    MatrixMultiplyThreaded,
     Gemm,
 }
 
-static BACKEND: AtomicU8 = AtomicU8::new(0);
-
-/// Selects the library for every later product (process-wide; for benchmarks).
-pub fn set_gemm_backend(backend: GemmBackend) {
-    BACKEND.store(backend as u8, Ordering::Relaxed);
-}
-
-pub fn gemm_backend() -> GemmBackend {
-    match BACKEND.load(Ordering::Relaxed) {
-        1 => GemmBackend::MatrixMultiplyThreaded,
-        2 => GemmBackend::Gemm,
-        _ => GemmBackend::MatrixMultiply,
+impl Library {
+    /// Narrow products (n ≤ 64: the head's 3×3 taps with 32 outputs, GRViT's d×d heads) run
+    /// faster in `gemm`'s kernels than in matrixmultiply's (decision 0013).
+    fn for_shape(k: usize, n: usize) -> Self {
+        if n <= 64 && k >= 16 {
+            Self::Gemm
+        } else {
+            Self::MatrixMultiply
+        }
     }
 }
 
-/// `C[m, n] (row stride rsc) = A·B`, or `C += A·B` when `accumulate`.
-pub fn gemm(a: Mat, b: Mat, c: &mut [f32], rsc: usize, accumulate: bool) {
-    gemm_with(gemm_backend(), a, b, c, rsc, accumulate, true)
+/// `C[m, n] (row stride rsc) = A·B` or `+= A·B`, through a library, parallel over row blocks
+/// (or column blocks when the rows are few) on the native path's pool: the reference product
+/// `ereformer bench` compares the network's rate with.
+pub fn gemm(a: Mat, b: Mat, c: &mut [f32], rsc: usize, accumulate: Accumulate) {
+    library_product(a, b, c, rsc, accumulate, Workers::Pool)
 }
 
-/// [`gemm`] without any threading inside (for calls from parallel loops).
-pub fn gemm_serial(a: Mat, b: Mat, c: &mut [f32], rsc: usize, accumulate: bool) {
-    gemm_with(GemmBackend::MatrixMultiply, a, b, c, rsc, accumulate, false)
+/// [`gemm`] on the calling thread alone (for calls from parallel loops).
+pub fn gemm_serial(a: Mat, b: Mat, c: &mut [f32], rsc: usize, accumulate: Accumulate) {
+    library_product(a, b, c, rsc, accumulate, Workers::Caller)
 }
 
-pub fn gemm_with(
-    backend: GemmBackend,
+fn library_product(
     a: Mat,
     b: Mat,
     c: &mut [f32],
     rsc: usize,
-    accumulate: bool,
-    threads: bool,
+    accumulate: Accumulate,
+    workers: Workers,
 ) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert_eq!(b.rows, k, "inner dimensions");
     if m == 0 || n == 0 {
         return;
     }
-    if m > 0 && n > 0 {
-        assert!((m - 1) * rsc + n <= c.len(), "output view out of bounds");
-    }
+    assert!((m - 1) * rsc + n <= c.len(), "output view out of bounds");
     if k == 0 {
-        if !accumulate {
+        if accumulate == Accumulate::Overwrite {
             for r in 0..m {
                 c[r * rsc..r * rsc + n].fill(0.0);
             }
@@ -77,18 +67,10 @@ pub fn gemm_with(
     }
     a.check();
     b.check();
-    // Narrow products (n ≤ 64: the head's 3×3 taps with 32 outputs, GRViT's d×d heads) run
-    // faster in `gemm`'s kernels than in matrixmultiply's (decision 0013); its serial mode is
-    // used inside parallel loops.
-    let backend = if backend == GemmBackend::MatrixMultiply && n <= 64 && k >= 16 {
-        GemmBackend::Gemm
-    } else {
-        backend
-    };
+    let library = Library::for_shape(k, n);
     // Threaded products are cut into row blocks (or column blocks when the rows are few), one
-    // serial product each, on the native path's pool; `MatrixMultiplyThreaded` uses
-    // matrixmultiply's own threads instead.
-    if backend != GemmBackend::MatrixMultiplyThreaded && threads && m * n * k >= 1 << 20 {
+    // serial product each, on the native path's pool.
+    if workers == Workers::Pool && m * n * k >= 1 << 20 {
         let tasks = (threads::current_num_threads() * 2).max(1);
         if m >= tasks * 64 {
             // Row blocks (multiples of 32 rows).
@@ -101,7 +83,7 @@ pub fn gemm_with(
                     rows: per.min(m - r0),
                     ..a
                 };
-                gemm_with(backend, sub, b, cc, rsc, accumulate, false);
+                library_product(sub, b, cc, rsc, accumulate, Workers::Caller);
             });
             return;
         }
@@ -118,31 +100,32 @@ pub fn gemm_with(
                 };
                 // SAFETY: the blocks write disjoint columns of C, all inside `c` (checked
                 // above), and the views of A and B were checked too.
-                unsafe { serial_product(backend, a, block, cptr.at(c0), rsc, accumulate) }
+                unsafe { serial_product(library, a, block, cptr.at(c0), rsc, accumulate) }
             });
             return;
         }
     }
     // SAFETY: every view was bounds-checked above.
-    unsafe { serial_product(backend, a, b, c.as_mut_ptr(), rsc, accumulate) }
+    unsafe { serial_product(library, a, b, c.as_mut_ptr(), rsc, accumulate) }
 }
 
-/// `C (+)= A·B` on one thread, through `backend`'s library.
+/// `C (+)= A·B` on one thread, through `library`.
 ///
 /// # Safety
 /// The views of A and B must be in bounds (`Mat::check`), and `c` must point at `m` rows of
 /// `n` writable floats with row stride `rsc`, not read or written by anything else meanwhile.
 unsafe fn serial_product(
-    backend: GemmBackend,
+    library: Library,
     a: Mat,
     b: Mat,
     c: *mut f32,
     rsc: usize,
-    accumulate: bool,
+    accumulate: Accumulate,
 ) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
-    match backend {
-        GemmBackend::MatrixMultiply | GemmBackend::MatrixMultiplyThreaded => unsafe {
+    let accumulate = accumulate.adds();
+    match library {
+        Library::MatrixMultiply => unsafe {
             matrixmultiply::sgemm(
                 m,
                 k,
@@ -160,7 +143,7 @@ unsafe fn serial_product(
                 1,
             )
         },
-        GemmBackend::Gemm => unsafe {
+        Library::Gemm => unsafe {
             gemm::gemm(
                 m,
                 n,
@@ -742,9 +725,9 @@ pub fn packed_gemm_rows(
     len: usize,
     c: &mut [f32],
     ldc: usize,
-    accumulate: bool,
+    accumulate: Accumulate,
     epilogue: Epilogue,
-    threads: bool,
+    workers: Workers,
 ) {
     let (k, n) = (len, pb.n);
     if m == 0 || n == 0 {
@@ -752,7 +735,7 @@ pub fn packed_gemm_rows(
     }
     epilogue.check(n);
     assert!(
-        accumulate || !matches!(epilogue, Epilogue::BiasFirst(_)),
+        accumulate.adds() || !matches!(epilogue, Epilogue::BiasFirst(_)),
         "a bias added before a product that overwrites C"
     );
     assert!(
@@ -767,7 +750,7 @@ pub fn packed_gemm_rows(
     );
     assert!((m - 1) * ldc + n <= c.len(), "C view out of bounds");
     if k == 0 {
-        if !accumulate {
+        if accumulate == Accumulate::Overwrite {
             for r in 0..m {
                 c[r * ldc..r * ldc + n].fill(0.0);
             }
@@ -780,7 +763,7 @@ pub fn packed_gemm_rows(
     let panels_f32 = match &pb.store {
         Store::Tiles(tiles) => {
             return super::amx::gemm_rows(
-                a, lda, m, tiles, from, len, c, ldc, accumulate, epilogue, threads,
+                a, lda, m, tiles, from, len, c, ldc, accumulate, epilogue, workers,
             )
         }
         Store::Panels(panels) => panels,
@@ -823,7 +806,7 @@ pub fn packed_gemm_rows(
                     span,
                     k,
                     part,
-                    accumulate,
+                    accumulate.adds(),
                 );
                 r += tr;
             }
@@ -831,7 +814,7 @@ pub fn packed_gemm_rows(
             p += span;
         }
     };
-    for_each_task(threads, 2 * m * n * k, row_blocks, panels, pair, run);
+    for_each_task(workers, 2 * m * n * k, row_blocks, panels, pair, run);
 }
 
 /// `C (+)= A·B` with pre-packed B (all of its rows), parallel.
@@ -842,20 +825,21 @@ pub fn packed_gemm(
     pb: &PackedB,
     c: &mut [f32],
     ldc: usize,
-    accumulate: bool,
+    accumulate: Accumulate,
 ) {
+    let whole = (0, pb.k);
     packed_gemm_rows(
         a,
         lda,
         m,
         pb,
-        0,
-        pb.k,
+        whole.0,
+        whole.1,
         c,
         ldc,
         accumulate,
         Epilogue::None,
-        true,
+        Workers::Pool,
     )
 }
 
@@ -894,11 +878,11 @@ impl Linear {
 
     /// `y[rows, d_out] = x[rows, d_in]·W + b`; `x` has row stride `rsx`.
     pub fn forward(&self, x: &[f32], rows: usize, rsx: usize, y: &mut [f32]) {
-        self.forward_to(x, rows, rsx, y, self.d_out, false);
+        self.forward_to(x, rows, rsx, y, self.d_out, Accumulate::Overwrite);
     }
 
-    /// With an explicit output row stride; `accumulate` adds the layer's output to `y` (the
-    /// bias first, then the product).
+    /// With an explicit output row stride; [`Accumulate::Add`] adds the layer's output to `y`
+    /// (the bias first, then the product).
     pub fn forward_to(
         &self,
         x: &[f32],
@@ -906,12 +890,11 @@ impl Linear {
         rsx: usize,
         y: &mut [f32],
         rsy: usize,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) {
-        let epilogue = if accumulate {
-            self.accumulating_epilogue()
-        } else {
-            self.bias_epilogue()
+        let epilogue = match accumulate {
+            Accumulate::Add => self.accumulating_epilogue(),
+            Accumulate::Overwrite => self.bias_epilogue(),
         };
         self.forward_cols(x, rows, rsx, y, rsy, accumulate, 0, self.d_in, epilogue);
     }
@@ -919,7 +902,8 @@ impl Linear {
     /// `y = GELU(x·W + b)` (row stride `d_out`): the FFN's first layer.
     pub fn forward_gelu(&self, x: &[f32], rows: usize, rsx: usize, y: &mut [f32]) {
         let epilogue = self.gelu_epilogue();
-        self.forward_cols(x, rows, rsx, y, self.d_out, false, 0, self.d_in, epilogue);
+        let whole = Accumulate::Overwrite;
+        self.forward_cols(x, rows, rsx, y, self.d_out, whole, 0, self.d_in, epilogue);
     }
 
     /// Uses only the input features `from..from+len` of the weight (a product with one part
@@ -933,7 +917,7 @@ impl Linear {
         rsx: usize,
         y: &mut [f32],
         rsy: usize,
-        accumulate: bool,
+        accumulate: Accumulate,
         from: usize,
         len: usize,
         epilogue: Epilogue,
@@ -949,7 +933,7 @@ impl Linear {
             rsy,
             accumulate,
             epilogue,
-            true,
+            Workers::Pool,
         );
     }
 
@@ -1018,35 +1002,22 @@ mod tests {
                 .collect();
             let pb = PackedB::new(&b, k, n);
             assert_eq!(pb.unpack(), b);
-            for accumulate in [false, true] {
+            for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
                 let mut want = vec![1.0; m * n];
-                gemm_with(
-                    GemmBackend::MatrixMultiply,
-                    Mat::rm(&a, m, k, k),
-                    Mat::rm(&b, k, n, n),
-                    &mut want,
-                    n,
-                    accumulate,
-                    false,
-                );
+                let (a_view, b_view) = (Mat::rm(&a, m, k, k), Mat::rm(&b, k, n, n));
+                gemm_serial(a_view, b_view, &mut want, n, accumulate);
                 let mut got = vec![1.0; m * n];
                 packed_gemm(&a, k, m, &pb, &mut got, n, accumulate);
                 let diff = max_diff(&want, &got);
-                assert!(diff < 1e-3, "{m}x{k}x{n} accumulate {accumulate}: {diff}");
+                assert!(diff < 1e-3, "{m}x{k}x{n} {accumulate:?}: {diff}");
             }
             // Rows from..from+len of B against the columns from..from+len of A.
             if k >= 4 {
                 let (from, len) = (1, k / 2);
                 let mut want = vec![0.0; m * n];
-                gemm_with(
-                    GemmBackend::MatrixMultiply,
-                    Mat::rm(&a[from..], m, len, k),
-                    Mat::rm(&b[from * n..], len, n, n),
-                    &mut want,
-                    n,
-                    false,
-                    false,
-                );
+                let a_view = Mat::rm(&a[from..], m, len, k);
+                let b_view = Mat::rm(&b[from * n..], len, n, n);
+                gemm_serial(a_view, b_view, &mut want, n, Accumulate::Overwrite);
                 let mut got = vec![0.0; m * n];
                 packed_gemm_rows(
                     &a[from..],
@@ -1057,9 +1028,9 @@ mod tests {
                     len,
                     &mut got,
                     n,
-                    false,
+                    Accumulate::Overwrite,
                     Epilogue::None,
-                    true,
+                    Workers::Pool,
                 );
                 let diff = max_diff(&want, &got);
                 assert!(diff < 1e-3, "{m}x{k}x{n} rows {from}+{len}: {diff}");
@@ -1091,18 +1062,12 @@ mod tests {
         assert!(!at(TILES_MIN_COLS - 32));
         assert_eq!(gate.weight.unpack(), w);
         let mut want = vec![0.0; m * n];
-        gemm_with(
-            GemmBackend::MatrixMultiply,
-            Mat::rm(&a, m, 2 * d, 2 * d),
-            Mat::rm(&w, 2 * d, n, n),
-            &mut want,
-            n,
-            false,
-            false,
-        );
+        let (a_view, w_view) = (Mat::rm(&a, m, 2 * d, 2 * d), Mat::rm(&w, 2 * d, n, n));
+        gemm_serial(a_view, w_view, &mut want, n, Accumulate::Overwrite);
         let mut got = vec![0.0; m * n];
-        gate.forward_cols(&a, m, 2 * d, &mut got, n, false, 0, d, Epilogue::None);
-        gate.forward_cols(&a[d..], m, 2 * d, &mut got, n, true, d, d, Epilogue::None);
+        let (first, then) = (Accumulate::Overwrite, Accumulate::Add);
+        gate.forward_cols(&a, m, 2 * d, &mut got, n, first, 0, d, Epilogue::None);
+        gate.forward_cols(&a[d..], m, 2 * d, &mut got, n, then, d, d, Epilogue::None);
         let diff = max_diff(&want, &got);
         assert!(diff < 1e-4, "two segments against one product: {diff}");
     }
@@ -1128,7 +1093,7 @@ mod tests {
             let plain = Linear::new(w, None, k, n);
             let rs = n + 24;
             let start: Vec<f32> = (0..m * rs).map(|i| (i % 17) as f32 * 0.05 - 0.4).collect();
-            let product = |y: &mut [f32], accumulate: bool| {
+            let product = |y: &mut [f32], accumulate: Accumulate| {
                 layer.forward_cols(&a, m, k, y, rs, accumulate, 0, k, Epilogue::None)
             };
             let rows = |y: &mut [f32], f: &dyn Fn(&mut [f32])| {
@@ -1137,27 +1102,28 @@ mod tests {
             let add_bias = |row: &mut [f32]| row.iter_mut().zip(&b).for_each(|(v, &bb)| *v += bb);
             // C = A·W + b.
             let mut want = start.clone();
-            product(&mut want, false);
+            product(&mut want, Accumulate::Overwrite);
             rows(&mut want, &add_bias);
             let mut got = start.clone();
-            layer.forward_to(&a, m, k, &mut got, rs, false);
+            layer.forward_to(&a, m, k, &mut got, rs, Accumulate::Overwrite);
             assert_eq!(want, got, "bias after, n = {n}");
             // C = (C + b) + A·W.
             let mut want = start.clone();
             rows(&mut want, &add_bias);
-            product(&mut want, true);
+            product(&mut want, Accumulate::Add);
             let mut got = start.clone();
-            layer.forward_to(&a, m, k, &mut got, rs, true);
+            layer.forward_to(&a, m, k, &mut got, rs, Accumulate::Add);
             assert_eq!(want, got, "bias before an accumulating product, n = {n}");
             // C = GELU(A·W + b), and GELU(A·W) without a bias.
             let mut want = vec![0.0; m * n];
-            layer.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
+            let whole = Accumulate::Overwrite;
+            layer.forward_cols(&a, m, k, &mut want, n, whole, 0, k, Epilogue::None);
             bias_gelu_rows(BlockMut::new(&mut want, m, n, n), Some(&b));
             let mut got = vec![0.0; m * n];
             layer.forward_gelu(&a, m, k, &mut got);
             assert_eq!(want, got, "bias and GELU, n = {n}");
             let mut want = vec![0.0; m * n];
-            plain.forward_cols(&a, m, k, &mut want, n, false, 0, k, Epilogue::None);
+            plain.forward_cols(&a, m, k, &mut want, n, whole, 0, k, Epilogue::None);
             bias_gelu_rows(BlockMut::new(&mut want, m, n, n), Some(&vec![0.0; n]));
             let mut got = vec![0.0; m * n];
             plain.forward_gelu(&a, m, k, &mut got);

@@ -7,9 +7,10 @@
 //! `Σ_{ky,kx} in[j + ky·(w+2) + kx] · W[ky, kx]`: nine GEMMs on row-shifted views of one
 //! buffer, no im2col copy at all.
 
-use super::threads;
+use super::threads::{self, Workers};
 
 use super::gemm::packed_gemm_rows;
+use super::view::Accumulate;
 use super::kernels::dispatch;
 use super::params::ConvTaps;
 use crate::model::interpolate::bicubic_matrix;
@@ -194,9 +195,10 @@ pub fn conv3x3_tiled(
                     cin,
                     tile,
                     cout,
-                    t > 0,
+                    // The first tap writes the tile, the others add to it.
+                    if t > 0 { Accumulate::Add } else { Accumulate::Overwrite },
                     super::kernels::Epilogue::None,
-                    false,
+                    Workers::Caller,
                 );
             }
             epilogue(tile);

@@ -1,7 +1,7 @@
-//! A native CPU forward path for the EReFormer network: the same math as the burn network
-//! ([`crate::model::Ereformer::forward`], every quirk included), on plain `f32` buffers with
-//! fused kernels, tuned GEMMs and a thread pool of its own (architecture §18; §18.10 says when
-//! it runs).
+//! The native CPU backend of the EReFormer network: it executes the same step
+//! ([`crate::model::plan::Plan`]) as the burn network ([`crate::model::Ereformer::forward`]),
+//! with the same math, every quirk included, on plain `f32` buffers with fused kernels, tuned
+//! GEMMs and a thread pool of its own (architecture §18; §18.10 says when it runs).
 //!
 //! The modules, lowest layer first; each uses only those above it in this list:
 //!
@@ -20,7 +20,8 @@
 //! * [`attention`]: window tables and the shifted-window attention kernel.
 //! * [`params`]: the parameters copied out of a loaded burn network.
 //! * [`head`]: the head's convolutions (shifted GEMMs) and bicubic resize (4-tap, separable).
-//! * [`network`]: [`CpuNetwork`], [`CpuResolution`], [`CpuState`], [`Workspace`].
+//! * [`network`]: [`CpuNetwork`], which executes the plan's ops on a [`Workspace`] of
+//!   buffers named by the values they hold, and [`HostTables`], its tables for one input size.
 
 pub mod amx;
 pub mod attention;
@@ -33,4 +34,4 @@ pub mod params;
 pub mod threads;
 pub mod view;
 
-pub use network::{CpuNetwork, CpuResolution, CpuState, CpuTrace, Workspace};
+pub use network::{CpuNetwork, HostTables, Workspace};

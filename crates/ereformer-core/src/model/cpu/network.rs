@@ -1,8 +1,10 @@
-//! The whole network on host buffers: same math, same quirks and same order of operations as
-//! [`crate::model::Ereformer::forward`], with fused kernels and reused scratch buffers.
+//! The whole network on host buffers: the step's [`Plan`] executed op by op, as
+//! [`crate::model::Ereformer::forward`] executes it on burn tensors, with the same math and
+//! order of operations, fused kernels and reused scratch buffers.
 
-use std::collections::BTreeMap;
-use std::time::Instant;
+use std::sync::Arc;
+
+use burn::tensor::TensorData;
 
 use super::threads;
 
@@ -14,18 +16,21 @@ use super::kernels::{
     phi_inplace, Epilogue, LnParams,
 };
 use super::params::{Block, Ffn, GrvitParams, Params};
-use super::view::{BlockMut, Mat};
-use crate::model::ereformer::{Ereformer, Stage};
-use crate::model::grid::{scale_grids, Grid, WindowTables};
+use super::threads::Workers;
+use super::view::{Accumulate, BlockMut, Mat};
+use crate::model::ereformer::Ereformer;
+use crate::model::grid::{Grid, WindowTables};
 use crate::model::interpolate::bicubic_matrix;
+use crate::model::plan::{
+    record_shape, GrvitNames, HeadNames, Op, Plan, Value, RESIZED_TRACE_CHANNELS,
+};
+use crate::model::step::{state_shapes, RecurrentState, Resolution};
+use crate::model::trace::Trace;
 
-/// Everything that depends on the input size: window tables per scale and shift, the resized
-/// position embeddings, the head's 4-tap resize tables.
+/// The native backend's tables for one input size: window tables per scale and shift, the
+/// resized position embeddings, the head's 4-tap resize tables.
 #[derive(Debug, Clone)]
-pub struct CpuResolution {
-    pub height: usize,
-    pub width: usize,
-    pub grids: [Grid; 4],
+pub struct HostTables {
     /// `[unshifted, shifted]` per scale.
     pub windows: Vec<[WindowTables; 2]>,
     /// `P_i` `[N_i, C_i]`.
@@ -34,79 +39,101 @@ pub struct CpuResolution {
     pub head_cols: Taps,
 }
 
-/// The four recurrent states as host buffers `[B, N_i, C_i]`; zeros after a reset (architecture
-/// §6.3: a missing state is zeros).
-#[derive(Debug, Clone, Default)]
-pub struct CpuState {
-    pub batch: usize,
-    pub size: (usize, usize),
-    pub states: [Vec<f32>; 4],
-}
-
-impl CpuState {
-    /// Zero states for `batch` inputs of `height × width`.
-    pub fn zeros(net: &CpuNetwork, batch: usize, height: usize, width: usize) -> Self {
-        let grids = scale_grids(height, width);
-        Self {
-            batch,
-            size: (height, width),
-            states: std::array::from_fn(|i| vec![0.0; batch * grids[i].tokens() * net.widths()[i]]),
-        }
-    }
-
-    pub fn fits(&self, batch: usize, height: usize, width: usize) -> bool {
-        self.batch == batch && self.size == (height, width)
-    }
-}
-
-/// Reused scratch memory of [`CpuNetwork::forward`]; buffers only ever grow, so after the first
-/// step at a size nothing more is allocated.
+/// Reused scratch memory of [`CpuNetwork::forward`], one buffer per role; buffers only ever
+/// grow, so after the first step at a size nothing more is allocated.
 #[derive(Debug, Default)]
 pub struct Workspace {
-    x: Vec<f32>,
-    t: Vec<f32>,
-    t2: Vec<f32>,
+    /// [`Value::Running`]: the activation the layers hand on, `[B·N, C]`.
+    running: Vec<f32>,
+    /// [`Value::Feature`]`(i)`: encoder stage `i`'s normalised output.
+    features: [Vec<f32>; 4],
+    /// [`Value::Recurrent`]`(i)`: GRViT_i's output.
+    recurrent: [Vec<f32>; 4],
+    /// [`Value::Upsampled`]: the decoder scale's PatchSplitting output.
+    upsampled: Vec<f32>,
+    /// The patch embedding's im2col rows `[B·N_0, Cin·16]`, then its product before the norm.
+    patches: Vec<f32>,
+    embedded: Vec<f32>,
+    /// A layer's normalised input (in window slots or token rows), and the second one: the
+    /// keys' and values' source of a CASC block, GRViT's state, an FFN's input.
+    normed: Vec<f32>,
+    normed_second: Vec<f32>,
+    /// `[q | k | v]` rows (window slots, or GRViT's tokens).
     qkv: Vec<f32>,
-    o: Vec<f32>,
-    a: Vec<f32>,
-    hid: Vec<f32>,
-    u: Vec<f32>,
-    kvm: Vec<f32>,
-    feats: [Vec<f32>; 4],
-    outs: [Vec<f32>; 4],
-    pad0: Vec<f32>,
-    conv0: Vec<f32>,
-    cols: Vec<f32>,
-    pad1: Vec<f32>,
-    conv1: Vec<f32>,
+    /// The same on token rows, before the gather into windows (mostly padded grids).
+    qkv_tokens: Vec<f32>,
+    /// Attention output (window slots), and on token rows after the scatter.
+    attended: Vec<f32>,
+    attended_tokens: Vec<f32>,
+    /// An attention output's projection.
+    projected: Vec<f32>,
+    /// GRViT's per-head `φ(k)ᵀ v` products `[B·heads, d, d]`.
+    kv_products: Vec<f32>,
+    /// GRViT's update gate before the sigmoid.
+    gate: Vec<f32>,
+    /// An FFN's hidden activations `[rows, 4C]`.
+    hidden: Vec<f32>,
+    /// PatchSplitting's channel-increasing product `[B·N, 4·C_out]`.
+    split_product: Vec<f32>,
+    /// The head's maps: normalised with a zero border, after conv2d0, resized along the
+    /// columns, resized with a zero border, after conv1.
+    head_normed: Vec<f32>,
+    head_conv0: Vec<f32>,
+    head_columns: Vec<f32>,
+    head_resized: Vec<f32>,
+    head_conv1: Vec<f32>,
 }
 
 impl Workspace {
     /// Total capacity of every scratch buffer, in f32 elements.
     pub fn capacity(&self) -> usize {
         let single = [
-            &self.x,
-            &self.t,
-            &self.t2,
+            &self.running,
+            &self.upsampled,
+            &self.patches,
+            &self.embedded,
+            &self.normed,
+            &self.normed_second,
             &self.qkv,
-            &self.o,
-            &self.a,
-            &self.hid,
-            &self.u,
-            &self.kvm,
-            &self.pad0,
-            &self.conv0,
-            &self.cols,
-            &self.pad1,
-            &self.conv1,
+            &self.qkv_tokens,
+            &self.attended,
+            &self.attended_tokens,
+            &self.projected,
+            &self.kv_products,
+            &self.gate,
+            &self.hidden,
+            &self.split_product,
+            &self.head_normed,
+            &self.head_conv0,
+            &self.head_columns,
+            &self.head_resized,
+            &self.head_conv1,
         ];
         single.iter().map(|v| v.capacity()).sum::<usize>()
             + self
-                .feats
+                .features
                 .iter()
-                .chain(&self.outs)
+                .chain(&self.recurrent)
                 .map(Vec::capacity)
                 .sum::<usize>()
+    }
+
+    /// Sets a token value of the plan (`values` as `[B·N, C]` rows), for [`CpuNetwork::run_part`].
+    pub fn set(&mut self, value: Value, values: &[f32]) {
+        buf(self.value(value), values.len()).copy_from_slice(values);
+    }
+
+    /// The buffer holding a token value of the plan.
+    fn value(&mut self, value: Value) -> &mut Vec<f32> {
+        match value {
+            Value::Running => &mut self.running,
+            Value::Feature(i) => &mut self.features[i],
+            Value::Recurrent(i) => &mut self.recurrent[i],
+            Value::Upsampled => &mut self.upsampled,
+            Value::Input | Value::PositionEmbedding(_) => {
+                unreachable!("{value:?} is not a value the workspace holds")
+            }
+        }
     }
 }
 
@@ -118,49 +145,17 @@ fn buf(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut v[..len]
 }
 
-/// What a native step records: named intermediates (names as in [`crate::model::Trace`]) and
-/// the time spent in each stage.
-#[derive(Debug, Default)]
-pub struct CpuTrace {
-    pub record_tensors: bool,
-    pub time_stages: bool,
-    pub tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
-    pub stage_seconds: BTreeMap<Stage, f64>,
-}
-
-struct Rec<'a> {
-    trace: Option<&'a mut CpuTrace>,
-    start: Instant,
-}
-
-impl Rec<'_> {
-    fn on(&self) -> bool {
-        self.trace.as_ref().is_some_and(|t| t.record_tensors)
-    }
-
-    fn put(&mut self, name: &str, shape: Vec<usize>, values: &[f32]) {
-        if let Some(t) = self.trace.as_deref_mut() {
-            if t.record_tensors {
-                t.tensors.insert(name.to_owned(), (shape, values.to_vec()));
-            }
-        }
-    }
-
-    fn end(&mut self, stage: Stage) {
-        if let Some(t) = self.trace.as_deref_mut() {
-            if t.time_stages {
-                let now = Instant::now();
-                *t.stage_seconds.entry(stage).or_default() += (now - self.start).as_secs_f64();
-                self.start = now;
-            }
-        }
-    }
+/// Records a host buffer under `name` when the trace wants tensors.
+fn put(trace: &mut Option<&mut Trace>, name: &str, shape: Vec<usize>, values: &[f32]) {
+    Trace::record(trace, name, || TensorData::new(values.to_vec(), shape));
 }
 
 /// The EReFormer network as native CPU kernels, built from a loaded [`Ereformer`].
 #[derive(Debug, Clone)]
 pub struct CpuNetwork {
     p: Params,
+    /// The step, as the burn network executes it.
+    plan: Arc<Plan>,
 }
 
 impl CpuNetwork {
@@ -173,8 +168,10 @@ impl CpuNetwork {
     /// Takes over `model`'s parameters, releasing each burn module once it is converted (the
     /// peak memory is then the native weights plus one module, not both networks).
     pub fn from_model(model: Ereformer) -> Self {
+        let plan = model.plan.clone();
         Self {
             p: Params::from_model(model),
+            plan,
         }
     }
 
@@ -187,35 +184,38 @@ impl CpuNetwork {
     }
 
     /// Precomputes what depends on the input size (any H, W ≥ 1).
-    pub fn resolution(&self, height: usize, width: usize) -> CpuResolution {
+    pub fn resolution(&self, height: usize, width: usize) -> Resolution<HostTables> {
         let ws = self.p.window;
-        let grids = scale_grids(height, width);
-        let windows = grids
-            .iter()
-            .map(|&g| {
-                [
-                    WindowTables::new(g, ws, 0),
-                    WindowTables::new(g, ws, ws / 2),
-                ]
-            })
-            .collect();
-        let pos_embeds = self
-            .p
-            .pos_embeds
-            .iter()
-            .zip(grids)
-            .zip(self.p.widths)
-            .map(|(((pos, g), grid), c)| resize_pos_embed(pos, *g, grid, c))
-            .collect();
-        CpuResolution {
-            height,
-            width,
-            grids,
-            windows,
-            pos_embeds,
-            head_rows: Taps::new(grids[0].h, height, true),
-            head_cols: Taps::new(grids[0].w, width, true),
-        }
+        Resolution::new(height, width, |grids| {
+            let windows = grids
+                .iter()
+                .map(|&g| {
+                    [
+                        WindowTables::new(g, ws, 0),
+                        WindowTables::new(g, ws, ws / 2),
+                    ]
+                })
+                .collect();
+            let pos_embeds = self
+                .p
+                .pos_embeds
+                .iter()
+                .zip(grids)
+                .zip(self.p.widths)
+                .map(|(((pos, g), grid), c)| resize_pos_embed(pos, *g, grid, c))
+                .collect();
+            HostTables {
+                windows,
+                pos_embeds,
+                head_rows: Taps::new(grids[0].h, height, true),
+                head_cols: Taps::new(grids[0].w, width, true),
+            }
+        })
+    }
+
+    /// Shapes of the recurrent states for `batch` inputs of `height × width`.
+    pub fn state_shapes(&self, batch: usize, height: usize, width: usize) -> [[usize; 3]; 4] {
+        state_shapes(batch, height, width, self.p.widths)
     }
 
     /// One step: `input [B, Cin, H, W]` (NCHW, contiguous) → depth `[B, 1, H, W]`; `state` is
@@ -225,229 +225,132 @@ impl CpuNetwork {
         &self,
         input: &[f32],
         dims: [usize; 4],
-        state: &mut CpuState,
-        res: &CpuResolution,
+        state: &mut RecurrentState<Vec<f32>>,
+        res: &Resolution<HostTables>,
         ws: &mut Workspace,
-        trace: Option<&mut CpuTrace>,
+        trace: Option<&mut Trace>,
     ) -> Vec<f32> {
-        super::threads::install(|| self.forward_on_pool(input, dims, state, res, ws, trace))
+        let ops = &self.plan.ops;
+        super::threads::install(|| self.execute(ops, input, dims, state, res, ws, trace))
     }
 
-    fn forward_on_pool(
+    /// Runs `ops`, a part of a step's plan, on the values the workspace holds (set them with
+    /// [`Workspace::set`]); returns the depth if the part ends with the head (else nothing).
+    /// Benchmarks time the network's parts this way.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run_part(
         &self,
+        ops: &[Op],
         input: &[f32],
         dims: [usize; 4],
-        state: &mut CpuState,
-        res: &CpuResolution,
+        state: &mut RecurrentState<Vec<f32>>,
+        res: &Resolution<HostTables>,
         ws: &mut Workspace,
-        trace: Option<&mut CpuTrace>,
+    ) -> Vec<f32> {
+        super::threads::install(|| self.execute(ops, input, dims, state, res, ws, None))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn execute(
+        &self,
+        ops: &[Op],
+        input: &[f32],
+        dims: [usize; 4],
+        state: &mut RecurrentState<Vec<f32>>,
+        res: &Resolution<HostTables>,
+        ws: &mut Workspace,
+        mut trace: Option<&mut Trace>,
     ) -> Vec<f32> {
         let [batch, cin, h, w] = dims;
         assert_eq!(cin, self.p.in_chans, "input channels");
         assert_eq!((h, w), (res.height, res.width), "resolution");
-        assert!(state.fits(batch, h, w), "state size");
         assert_eq!(input.len(), batch * cin * h * w, "input length");
-        let mut rec = Rec {
-            trace,
-            start: Instant::now(),
-        };
-        let c = self.p.widths;
-        let g = res.grids;
-        if rec.on() {
-            for (i, p) in res.pos_embeds.iter().enumerate() {
-                rec.put(
-                    &format!("pos_embed_{i}.resized"),
-                    vec![1, g[i].tokens(), c[i]],
-                    p,
-                );
-            }
-            rec.put("input", dims.to_vec(), input);
+        let shapes = self.state_shapes(batch, h, w);
+        if state.states.is_none() {
+            *state = RecurrentState::zeros(shapes);
         }
-
-        // Encoder.
-        self.patch_embed(input, dims, g[0], ws);
-        rec.put(
-            "encoder.patch_embed",
-            vec![batch, g[0].tokens(), c[0]],
-            &ws.x[..batch * g[0].tokens() * c[0]],
-        );
-        for i in 0..4 {
-            let n = g[i].tokens();
-            for blk in &self.p.stages[i] {
-                self.swin_block(blk, batch, &res.windows[i][blk.shifted as usize], ws);
-            }
-            let len = batch * n * c[i];
-            rec.put(
-                &format!("encoder.stage{i}.raw"),
-                vec![batch, n, c[i]],
-                &ws.x[..len],
-            );
-            let norm = &self.p.norms[i];
-            let f = buf(&mut ws.feats[i], len);
-            layer_norm_parallel(&ws.x, f, batch * n, c[i], &norm.gamma, &norm.beta, norm.eps);
-            rec.put(&format!("encoder.stage{i}"), vec![batch, n, c[i]], f);
-            if i < 3 {
-                self.merge(i, batch, g[i], ws);
-                let m = g[i + 1].tokens();
-                rec.put(
-                    &format!("encoder.stage{i}.down"),
-                    vec![batch, m, c[i + 1]],
-                    &ws.x[..batch * m * c[i + 1]],
-                );
-            }
-        }
-        rec.end(Stage::Encoder);
-
-        for i in 0..4 {
-            self.grvit(
-                i,
-                batch,
-                g[i].tokens(),
-                &mut state.states[i],
-                &res.pos_embeds[i],
-                ws,
-                &mut rec,
-            );
-        }
-        rec.end(Stage::Grvit);
-
-        // Bottleneck and decoder.
-        let (n3, c3) = (g[3].tokens(), c[3]);
-        let len3 = batch * n3 * c3;
-        buf(&mut ws.x, len3).copy_from_slice(&ws.outs[3][..len3]);
-        for (j, blk) in self.p.resblocks.iter().enumerate() {
-            self.swin_block(blk, batch, &res.windows[3][blk.shifted as usize], ws);
-            rec.put(&format!("resblock_{j}"), vec![batch, n3, c3], &ws.x[..len3]);
-        }
-        add_assign_parallel(&mut ws.x[..len3], &ws.outs[3][..len3]);
-        rec.put("fuse_stage4", vec![batch, n3, c3], &ws.x[..len3]);
-        for (j, blk) in self.p.decoder1.iter().enumerate() {
-            self.swin_block(blk, batch, &res.windows[3][blk.shifted as usize], ws);
-            rec.put(
-                &format!("decoder1_block{j}"),
-                vec![batch, n3, c3],
-                &ws.x[..len3],
-            );
-        }
-        for (k, dec) in self.p.decoders.iter().enumerate() {
-            let scale = 2 - k;
-            let name = k + 2;
-            let (n, cs) = (g[scale].tokens(), c[scale]);
-            let len = batch * n * cs;
-            self.split(k, batch, g[scale + 1], g[scale], ws);
-            rec.put(
-                &format!("PatchSplitting{}", k + 1),
-                vec![batch, n, cs],
-                &ws.u[..len],
-            );
-            buf(&mut ws.x, len).copy_from_slice(&ws.u[..len]);
-            for (j, blk) in dec.queries.iter().enumerate() {
-                self.cross_block(
-                    blk,
-                    batch,
-                    scale,
-                    &res.windows[scale][blk.shifted as usize],
-                    ws,
-                );
-                rec.put(
-                    &format!("decoder{name}_query{j}"),
-                    vec![batch, n, cs],
-                    &ws.x[..len],
-                );
-            }
-            add_assign_parallel(&mut ws.x[..len], &ws.u[..len]);
-            rec.put(
-                &format!("fuse_stage{}", scale + 1),
-                vec![batch, n, cs],
-                &ws.x[..len],
-            );
-            for (j, blk) in dec.blocks.iter().enumerate() {
-                self.swin_block(blk, batch, &res.windows[scale][blk.shifted as usize], ws);
-                rec.put(
-                    &format!("decoder{name}_block{j}"),
-                    vec![batch, n, cs],
-                    &ws.x[..len],
-                );
+        assert!(state.fits(shapes), "state size");
+        let states = state.states.as_mut().expect("states set above");
+        let t = &mut trace;
+        let (c, g) = (self.p.widths, res.grids);
+        // Token rows `[B, N_s, C_s]` at `scale`, in floats.
+        let len = |scale: usize| batch * g[scale].tokens() * c[scale];
+        let mut depth = Vec::new();
+        Trace::begin(t);
+        for op in ops {
+            match op {
+                Op::PatchEmbed => self.patch_embed(input, dims, g[0], ws),
+                Op::Swin { block, scale } => {
+                    let win = &res.tables.windows[*scale][block.shifted() as usize];
+                    self.swin_block(self.p.block(*block), batch, win, ws)
+                }
+                Op::Cross { block, scale } => {
+                    let win = &res.tables.windows[*scale][block.shifted() as usize];
+                    self.cross_block(self.p.block(*block), batch, *scale, win, ws)
+                }
+                Op::StageNorm { stage } => {
+                    let norm = &self.p.norms[*stage];
+                    let f = buf(&mut ws.features[*stage], len(*stage));
+                    let rows = batch * g[*stage].tokens();
+                    let (gamma, beta) = (&norm.gamma, &norm.beta);
+                    layer_norm_parallel(&ws.running, f, rows, c[*stage], gamma, beta, norm.eps);
+                }
+                Op::Merge { stage } => self.merge(*stage, batch, g[*stage], ws),
+                Op::Grvit { unit, names } => {
+                    let i = *unit;
+                    let n = g[i].tokens();
+                    let s = &mut states[i];
+                    self.grvit(i, batch, n, s, &res.tables.pos_embeds[i], ws, names, t);
+                }
+                Op::Copy { from, to, scale } => {
+                    let source = std::mem::take(ws.value(*from));
+                    let n = len(*scale);
+                    buf(ws.value(*to), n).copy_from_slice(&source[..n]);
+                    *ws.value(*from) = source;
+                }
+                Op::Add { to, from, scale } => {
+                    let source = std::mem::take(ws.value(*from));
+                    let n = len(*scale);
+                    add_assign_parallel(&mut ws.value(*to)[..n], &source[..n]);
+                    *ws.value(*from) = source;
+                }
+                Op::Split { decoder } => {
+                    let to = crate::model::plan::decoder_scale(*decoder);
+                    self.split(*decoder, batch, g[to + 1], g[to], ws)
+                }
+                Op::Head { names } => {
+                    depth = self.head(batch, res, ws, names, t);
+                    put(t, &names.depth, vec![batch, 1, h, w], &depth);
+                }
+                Op::Record { name, value, scale } => {
+                    if Trace::wants_tensors(t) {
+                        let shape = record_shape(*value, *scale, dims, &g, c);
+                        match value {
+                            Value::Input => put(t, name, shape, input),
+                            Value::PositionEmbedding(i) => {
+                                put(t, name, shape, &res.tables.pos_embeds[*i])
+                            }
+                            other => {
+                                let n = len(*scale);
+                                put(t, name, shape, &ws.value(*other)[..n])
+                            }
+                        }
+                    }
+                }
+                Op::EndStage(stage) => Trace::end(t, *stage, || {}),
             }
         }
-        rec.end(Stage::Decoder);
-
-        let depth = self.head(batch, res, ws, &mut rec);
-        rec.end(Stage::Head);
-        rec.put("depth", vec![batch, 1, h, w], &depth);
         depth
     }
 
-    /// Kernel benchmarks: runs one part of the network at `res` on a deterministic input
-    /// (`part`: `"merge0"`, `"split2"`, `"grvit0"`, `"block0"` (the first encoder block),
-    /// `"head"`).
-    #[doc(hidden)]
-    pub fn bench_part(&self, part: &str, res: &CpuResolution, ws: &mut Workspace) {
-        super::threads::install(|| self.bench_part_on_pool(part, res, ws))
-    }
-
-    fn bench_part_on_pool(&self, part: &str, res: &CpuResolution, ws: &mut Workspace) {
-        let g = res.grids;
-        let c = self.p.widths;
-        let fill = |v: &mut Vec<f32>, len: usize| {
-            let b = buf(v, len);
-            for (i, x) in b.iter_mut().enumerate() {
-                *x = ((i * 7919) % 1000) as f32 * 1e-3 - 0.5;
-            }
-        };
-        let (name, idx) = part.split_at(part.len() - 1);
-        let i: usize = idx.parse().unwrap_or(0);
-        match name {
-            "merge" => {
-                fill(&mut ws.x, g[i].tokens() * c[i]);
-                self.merge(i, 1, g[i], ws);
-            }
-            "split" => {
-                let scale = 2 - i;
-                fill(&mut ws.x, g[scale + 1].tokens() * c[scale + 1]);
-                self.split(i, 1, g[scale + 1], g[scale], ws);
-            }
-            "grvit" => {
-                fill(&mut ws.feats[i], g[i].tokens() * c[i]);
-                let mut s = vec![0.1; g[i].tokens() * c[i]];
-                let mut rec = Rec {
-                    trace: None,
-                    start: Instant::now(),
-                };
-                self.grvit(
-                    i,
-                    1,
-                    g[i].tokens(),
-                    &mut s,
-                    &res.pos_embeds[i],
-                    ws,
-                    &mut rec,
-                );
-            }
-            "block" => {
-                fill(&mut ws.x, g[0].tokens() * c[0]);
-                let blk = &self.p.stages[0][i];
-                self.swin_block(blk, 1, &res.windows[0][blk.shifted as usize], ws);
-            }
-            "hea" => {
-                fill(&mut ws.x, g[0].tokens() * c[0]);
-                let mut rec = Rec {
-                    trace: None,
-                    start: Instant::now(),
-                };
-                self.head(1, res, ws, &mut rec);
-            }
-            other => panic!("unknown part {other}"),
-        }
-    }
-
-    /// 4×4 stride-4 convolution over the zero-padded input (im2col + GEMM), then its LN → `x`.
+    /// 4×4 stride-4 convolution over the zero-padded input (im2col + GEMM), then its LN →
+    /// [`Value::Running`].
     fn patch_embed(&self, input: &[f32], dims: [usize; 4], g0: Grid, ws: &mut Workspace) {
         let [batch, cin, h, w] = dims;
         let k = cin * 16;
         let rows = batch * g0.tokens();
-        let cols = buf(&mut ws.t, rows * k);
-        threads::for_each_chunk_mut(cols, k, |row, out| {
+        let patches = buf(&mut ws.patches, rows * k);
+        threads::for_each_chunk_mut(patches, k, |row, out| {
             let (b, tok) = (row / g0.tokens(), row % g0.tokens());
             let (r, c) = (tok / g0.w, tok % g0.w);
             for ci in 0..cin {
@@ -465,33 +368,33 @@ impl CpuNetwork {
             }
         });
         let c0 = self.p.widths[0];
-        let o = buf(&mut ws.o, rows * c0);
-        self.p.embed.forward(cols, rows, k, o);
+        let embedded = buf(&mut ws.embedded, rows * c0);
+        self.p.embed.forward(patches, rows, k, embedded);
         let norm = &self.p.embed_norm;
-        let x = buf(&mut ws.x, rows * c0);
-        layer_norm_parallel(o, x, rows, c0, &norm.gamma, &norm.beta, norm.eps);
+        let x = buf(&mut ws.running, rows * c0);
+        layer_norm_parallel(embedded, x, rows, c0, &norm.gamma, &norm.beta, norm.eps);
     }
 
-    /// `x + W-MSA(LN1(x))`, then `x + FFN(LN2(x))`, on `ws.x` in place.
+    /// `x + W-MSA(LN1(x))`, then `x + FFN(LN2(x))`, on [`Value::Running`] in place.
     fn swin_block(&self, blk: &Block, batch: usize, win: &WindowTables, ws: &mut Workspace) {
         let c = blk.dim;
         let s = batch * win.slots();
         if win.mostly_padded() {
             // On the tokens, then into the windows (see `WindowTables::mostly_padded`).
             let n = batch * win.grid.tokens();
-            let t = buf(&mut ws.t, n * c);
+            let t = buf(&mut ws.normed, n * c);
             let ln = &blk.norm1;
-            layer_norm_parallel(&ws.x, t, n, c, &ln.gamma, &ln.beta, ln.eps);
-            let rows = buf(&mut ws.hid, n * 3 * c);
+            layer_norm_parallel(&ws.running, t, n, c, &ln.gamma, &ln.beta, ln.eps);
+            let rows = buf(&mut ws.qkv_tokens, n * 3 * c);
             blk.qkv.forward(t, n, c, rows);
             let fill = blk.qkv.bias_or_zero();
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
             self.attend_and_project(blk, batch, win, ws);
         } else if let Some(group) = fused_window_group(batch, win) {
-            window_block_fused(blk, batch, win, &mut ws.x, None, group);
+            window_block_fused(blk, batch, win, &mut ws.running, None, group);
         } else {
-            let t = buf(&mut ws.t, s * c);
-            win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
+            let t = buf(&mut ws.normed, s * c);
+            win.gather_norm(&ws.running, batch, c, &blk.norm1, t);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
             blk.qkv.forward(t, s, c, qkv);
             self.attend_and_project(blk, batch, win, ws);
@@ -499,7 +402,7 @@ impl CpuNetwork {
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
     }
 
-    /// CASC: queries `ws.x` (decoder), keys/values the GRViT output at `scale`.
+    /// CASC: queries [`Value::Running`] (decoder), keys and values [`Value::Recurrent`]`(scale)`.
     fn cross_block(
         &self,
         blk: &Block,
@@ -513,11 +416,11 @@ impl CpuNetwork {
         let (kv, norm_kv) = blk.cross.as_ref().expect("CASC block");
         if win.mostly_padded() {
             let n = batch * win.grid.tokens();
-            let (ln_q, t) = (&blk.norm1, buf(&mut ws.t, n * c));
-            layer_norm_parallel(&ws.x, t, n, c, &ln_q.gamma, &ln_q.beta, ln_q.eps);
-            let tk = buf(&mut ws.t2, n * c);
+            let (ln_q, t) = (&blk.norm1, buf(&mut ws.normed, n * c));
+            layer_norm_parallel(&ws.running, t, n, c, &ln_q.gamma, &ln_q.beta, ln_q.eps);
+            let tk = buf(&mut ws.normed_second, n * c);
             layer_norm_parallel(
-                &ws.outs[scale],
+                &ws.recurrent[scale],
                 tk,
                 n,
                 c,
@@ -525,30 +428,31 @@ impl CpuNetwork {
                 &norm_kv.beta,
                 norm_kv.eps,
             );
-            let rows = buf(&mut ws.hid, n * 3 * c);
-            blk.qkv.forward_to(t, n, c, rows, 3 * c, false);
-            kv.forward_to(tk, n, c, &mut rows[c..], 3 * c, false);
+            let rows = buf(&mut ws.qkv_tokens, n * 3 * c);
+            blk.qkv.forward_to(t, n, c, rows, 3 * c, Accumulate::Overwrite);
+            kv.forward_to(tk, n, c, &mut rows[c..], 3 * c, Accumulate::Overwrite);
             let mut fill = blk.qkv.bias_or_zero();
             fill.extend(kv.bias_or_zero());
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
             self.attend_and_project(blk, batch, win, ws);
         } else if let Some(group) = fused_window_group(batch, win) {
-            let cross = Some((&ws.outs[scale][..], kv, norm_kv));
-            window_block_fused(blk, batch, win, &mut ws.x, cross, group);
+            let cross = Some((&ws.recurrent[scale][..], kv, norm_kv));
+            window_block_fused(blk, batch, win, &mut ws.running, cross, group);
         } else {
-            let t = buf(&mut ws.t, s * c);
-            win.gather_norm(&ws.x, batch, c, &blk.norm1, t);
-            let tk = buf(&mut ws.t2, s * c);
-            win.gather_norm(&ws.outs[scale], batch, c, norm_kv, tk);
+            let t = buf(&mut ws.normed, s * c);
+            win.gather_norm(&ws.running, batch, c, &blk.norm1, t);
+            let tk = buf(&mut ws.normed_second, s * c);
+            win.gather_norm(&ws.recurrent[scale], batch, c, norm_kv, tk);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
-            blk.qkv.forward_to(t, s, c, qkv, 3 * c, false);
-            kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, false);
+            blk.qkv.forward_to(t, s, c, qkv, 3 * c, Accumulate::Overwrite);
+            kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, Accumulate::Overwrite);
             self.attend_and_project(blk, batch, win, ws);
         }
         ffn(&blk.norm2, &blk.ffn, batch * win.grid.tokens(), c, ws);
     }
 
-    /// Window attention on `ws.qkv`, `proj`, un-window and residual-add into `ws.x`.
+    /// Window attention on the `[q | k | v]` slots, `proj`, un-window and residual-add into
+    /// [`Value::Running`].
     fn attend_and_project(
         &self,
         blk: &Block,
@@ -559,7 +463,7 @@ impl CpuNetwork {
         let c = blk.dim;
         let m = win.window * win.window;
         let s = batch * win.slots();
-        let o = buf(&mut ws.o, s * c);
+        let o = buf(&mut ws.attended, s * c);
         window_attention(
             &ws.qkv,
             o,
@@ -573,27 +477,27 @@ impl CpuNetwork {
         );
         if win.mostly_padded() {
             let n = batch * win.grid.tokens();
-            let o_tokens = buf(&mut ws.a, n * c);
+            let o_tokens = buf(&mut ws.attended_tokens, n * c);
             win.scatter(o, batch, c, o_tokens);
-            let a = buf(&mut ws.t, n * c);
+            let a = buf(&mut ws.projected, n * c);
             blk.proj.forward(o_tokens, n, c, a);
-            add_assign_parallel(&mut ws.x[..n * c], a);
+            add_assign_parallel(&mut ws.running[..n * c], a);
         } else {
-            let a = buf(&mut ws.a, s * c);
+            let a = buf(&mut ws.projected, s * c);
             blk.proj.forward(o, s, c, a);
-            win.scatter_add(a, batch, c, &mut ws.x);
+            win.scatter_add(a, batch, c, &mut ws.running);
         }
     }
 
-    /// Patch merge of `ws.x` on grid `g` (channel-major 2×2 gather fused with its LN, then the
-    /// reduction) → `ws.x` on the coarser grid.
+    /// Patch merge of [`Value::Running`] on grid `g` (channel-major 2×2 gather fused with its
+    /// LN, then the reduction) → [`Value::Running`] on the coarser grid.
     fn merge(&self, i: usize, batch: usize, g: Grid, ws: &mut Workspace) {
         let c = self.p.widths[i];
         let out = g.coarser();
         let rows = batch * out.tokens();
         let merge = &self.p.merges[i];
-        let t = buf(&mut ws.t, rows * 4 * c);
-        let x = &ws.x;
+        let t = buf(&mut ws.normed, rows * 4 * c);
+        let x = &ws.running;
         threads::for_each_chunk_mut(t, 4 * c, |row, dst| {
             let (b, tok) = (row / out.tokens(), row % out.tokens());
             let (r, cc) = (tok / out.w, tok % out.w);
@@ -622,19 +526,20 @@ impl CpuNetwork {
                 );
             });
         });
-        let x = buf(&mut ws.x, rows * 2 * c);
+        let x = buf(&mut ws.running, rows * 2 * c);
         merge.reduction.forward(t, rows, 4 * c, x);
     }
 
-    /// PatchSplitting `k` of `ws.x` (grid `from`) to grid `to` → `ws.u` (architecture §8, quirk 4).
+    /// PatchSplitting `k` of [`Value::Running`] (grid `from`) to grid `to` →
+    /// [`Value::Upsampled`] (architecture §8, quirk 4).
     fn split(&self, k: usize, batch: usize, from: Grid, to: Grid, ws: &mut Workspace) {
         let split = &self.p.decoders[k].split;
         let cin = split.increase.d_in;
         let cout = split.increase.d_out / 4;
         let rows_in = batch * from.tokens();
-        let y = buf(&mut ws.hid, rows_in * 4 * cout);
-        split.increase.forward(&ws.x, rows_in, cin, y);
-        let u = buf(&mut ws.u, batch * to.tokens() * cout);
+        let y = buf(&mut ws.split_product, rows_in * 4 * cout);
+        split.increase.forward(&ws.running, rows_in, cin, y);
+        let u = buf(&mut ws.upsampled, batch * to.tokens() * cout);
         let (kept_h, kept_w) = (to.h / 2, to.w / 2);
         let y = &*y;
         threads::for_each_chunk_mut(u, cout, |row, dst| {
@@ -664,7 +569,8 @@ impl CpuNetwork {
         });
     }
 
-    /// GRViT_i (architecture §6) on `ws.feats[i]` with state `s` (updated in place) → `ws.outs[i]`.
+    /// GRViT_i (architecture §6) on [`Value::Feature`]`(i)` with state `s` (updated in place)
+    /// → [`Value::Recurrent`]`(i)`.
     #[allow(clippy::too_many_arguments)]
     fn grvit(
         &self,
@@ -674,15 +580,16 @@ impl CpuNetwork {
         s: &mut [f32],
         pos: &[f32],
         ws: &mut Workspace,
-        rec: &mut Rec,
+        names: &GrvitNames,
+        trace: &mut Option<&mut Trace>,
     ) {
         let p: &GrvitParams = &self.p.grvits[i];
         let (c, heads) = (p.dim, p.heads);
         let d = c / heads;
         let rows = batch * n;
-        let f = &ws.feats[i][..rows * c];
+        let f = &ws.features[i][..rows * c];
         // xp = x + P.
-        let xp = buf(&mut ws.outs[i], rows * c);
+        let xp = buf(&mut ws.recurrent[i], rows * c);
         threads::for_each_chunk_mut(xp, c, |row, o| {
             let x = &f[row * c..][..c];
             let pr = &pos[(row % n) * c..][..c];
@@ -690,13 +597,13 @@ impl CpuNetwork {
                 *o = x + pv;
             }
         });
-        let t = buf(&mut ws.t, rows * c);
+        let t = buf(&mut ws.normed, rows * c);
         layer_norm_parallel(xp, t, rows, c, &p.norm1.gamma, &p.norm1.beta, p.norm1.eps);
-        let t2 = buf(&mut ws.t2, rows * c);
+        let t2 = buf(&mut ws.normed_second, rows * c);
         layer_norm_parallel(s, t2, rows, c, &p.norm2.gamma, &p.norm2.beta, p.norm2.eps);
         let qkv = buf(&mut ws.qkv, rows * 3 * c);
         p.qkv_input.forward(t, rows, c, qkv);
-        p.qkv_state.forward_to(t2, rows, c, qkv, 3 * c, true);
+        p.qkv_state.forward_to(t2, rows, c, qkv, 3 * c, Accumulate::Add);
         threads::for_each_chunk_mut(qkv, 3 * c * 16, |_, chunk| {
             chunk
                 .chunks_mut(3 * c)
@@ -704,16 +611,16 @@ impl CpuNetwork {
         });
         // Associative, un-normalised linear attention: KV_h = φ(k_h)ᵀ v_h, o_h = φ(q_h) KV_h.
         let qkv = &*qkv;
-        let kvm = buf(&mut ws.kvm, batch * heads * d * d);
+        let kvm = buf(&mut ws.kv_products, batch * heads * d * d);
         threads::for_each_chunk_mut(kvm, d * d, |bh, out| {
             let (b, h) = (bh / heads, bh % heads);
             let base = &qkv[b * n * 3 * c..];
             let kt = Mat::tr(&base[c + h * d..], d, n, 3 * c);
             let v = Mat::rm(&base[2 * c + h * d..], n, d, 3 * c);
-            gemm_serial(kt, v, out, d, false);
+            gemm_serial(kt, v, out, d, Accumulate::Overwrite);
         });
         let kvm = &*kvm;
-        let o = buf(&mut ws.o, rows * c);
+        let o = buf(&mut ws.attended, rows * c);
         const CHUNK: usize = 256;
         threads::for_each_chunk_mut(o, CHUNK * c, |ci, oc| {
             let r0 = ci * CHUNK;
@@ -727,38 +634,37 @@ impl CpuNetwork {
                 for h in 0..heads {
                     let q = Mat::rm(&qkv[row * 3 * c + h * d..], take, d, 3 * c);
                     let kv = Mat::rm(&kvm[(b * heads + h) * d * d..], d, d, d);
-                    gemm_serial(q, kv, &mut oc[r * c + h * d..], c, false);
+                    gemm_serial(q, kv, &mut oc[r * c + h * d..], c, Accumulate::Overwrite);
                 }
                 r += take;
             }
         });
-        let a = buf(&mut ws.a, rows * c);
+        let a = buf(&mut ws.projected, rows * c);
         p.proj.forward(o, rows, c, a);
         // out = xp + a.
-        let out = &mut ws.outs[i][..rows * c];
+        let out = &mut ws.recurrent[i][..rows * c];
         add_assign_parallel(out, a);
         // u = σ(gate([x ; s])), s' = s(1 − u) + a·u.
-        let gate = buf(&mut ws.t, rows * c);
+        let gate = buf(&mut ws.gate, rows * c);
+        let whole = Accumulate::Overwrite;
         p.gate
-            .forward_cols(f, rows, c, gate, c, false, 0, c, Epilogue::None);
+            .forward_cols(f, rows, c, gate, c, whole, 0, c, Epilogue::None);
         let bias = p.gate.bias_epilogue();
-        p.gate.forward_cols(s, rows, c, gate, c, true, c, c, bias);
-        let a = &ws.a[..rows * c];
+        p.gate
+            .forward_cols(s, rows, c, gate, c, Accumulate::Add, c, c, bias);
+        let a = &ws.projected[..rows * c];
         threads::for_each_chunk_mut(&mut s[..rows * c], c * 64, |i, s| {
             let at = i * c * 64..i * c * 64 + s.len();
             gate_update_row(&gate[at.clone()], &a[at], s)
         });
-        rec.put(&format!("GRViT_{i}.attn"), vec![batch, n, c], a);
-        // MLP on the output, in place.
-        std::mem::swap(&mut ws.x, &mut ws.outs[i]);
+        let shape = || vec![batch, n, c];
+        put(trace, &names.attention, shape(), a);
+        // The MLP on the output, in place: the FFN works on the running value's buffer.
+        std::mem::swap(&mut ws.running, &mut ws.recurrent[i]);
         ffn(&p.norm3, &p.mlp, rows, c, ws);
-        std::mem::swap(&mut ws.x, &mut ws.outs[i]);
-        rec.put(
-            &format!("GRViT_{i}.out"),
-            vec![batch, n, c],
-            &ws.outs[i][..rows * c],
-        );
-        rec.put(&format!("GRViT_{i}.state"), vec![batch, n, c], s);
+        std::mem::swap(&mut ws.running, &mut ws.recurrent[i]);
+        put(trace, &names.output, shape(), &ws.recurrent[i][..rows * c]);
+        put(trace, &names.state, shape(), s);
     }
 
     /// LN (eps 1e-6) → conv2d0 (3×3) → bicubic (align corners) to H×W → 3×3 + ReLU → 1×1 →
@@ -767,9 +673,10 @@ impl CpuNetwork {
     fn head(
         &self,
         batch: usize,
-        res: &CpuResolution,
+        res: &Resolution<HostTables>,
         ws: &mut Workspace,
-        rec: &mut Rec,
+        names: &HeadNames,
+        trace: &mut Option<&mut Trace>,
     ) -> Vec<f32> {
         let g0 = res.grids[0];
         let (h0, w0) = (g0.h, g0.w);
@@ -781,15 +688,15 @@ impl CpuNetwork {
         let wp0 = w0 + 2;
         let wp1 = ww + 2;
         let mut depth = vec![0.0f32; batch * hh * ww];
-        let recording = rec.on();
+        let recording = Trace::wants_tensors(trace);
         let mut rec_norm = Vec::new();
         let mut rec_unflat = Vec::new();
         let mut rec_conv0 = Vec::new();
         let mut rec_resized = Vec::new();
         for b in 0..batch {
-            let y = &ws.x[b * g0.tokens() * c0..(b + 1) * g0.tokens() * c0];
+            let y = &ws.running[b * g0.tokens() * c0..(b + 1) * g0.tokens() * c0];
             let norm = &self.p.head_norm;
-            let pad0 = buf(&mut ws.pad0, (h0 + 3) * wp0 * c0);
+            let pad0 = buf(&mut ws.head_normed, (h0 + 3) * wp0 * c0);
             pad0.fill(0.0);
             threads::for_each_chunk_mut(
                 &mut pad0[wp0 * c0..(h0 + 1) * wp0 * c0],
@@ -821,7 +728,7 @@ impl CpuNetwork {
                     }
                 }
             }
-            let out0 = buf(&mut ws.conv0, h0 * wp0 * mid);
+            let out0 = buf(&mut ws.head_conv0, h0 * wp0 * mid);
             conv3x3_tiled(pad0, h0, wp0, conv0, out0, 8, |tile| {
                 let rows = tile.len() / mid;
                 add_rows(BlockMut::new(tile, rows, mid, mid), &conv0.bias)
@@ -836,12 +743,12 @@ impl CpuNetwork {
                 }
             }
             // Bicubic: columns (w0 → W) on the h0 rows, then rows (h0 → H) into the padded map.
-            let cols = buf(&mut ws.cols, h0 * ww * mid);
-            resize_cols(out0, h0, wp0, mid, &res.head_cols, cols, ww);
-            let pad1 = buf(&mut ws.pad1, (hh + 3) * wp1 * mid);
-            resize_rows(cols, ww, mid, &res.head_rows, pad1, hh, wp1);
+            let cols = buf(&mut ws.head_columns, h0 * ww * mid);
+            resize_cols(out0, h0, wp0, mid, &res.tables.head_cols, cols, ww);
+            let pad1 = buf(&mut ws.head_resized, (hh + 3) * wp1 * mid);
+            resize_rows(cols, ww, mid, &res.tables.head_rows, pad1, hh, wp1);
             if recording {
-                let chans = mid.min(8);
+                let chans = mid.min(RESIZED_TRACE_CHANNELS);
                 for ch in 0..chans {
                     for r in 0..hh {
                         for col in 0..ww {
@@ -850,7 +757,7 @@ impl CpuNetwork {
                     }
                 }
             }
-            let out1 = buf(&mut ws.conv1, hh * wp1 * hidden);
+            let out1 = buf(&mut ws.head_conv1, hh * wp1 * hidden);
             let (w2, b2) = (&self.p.conv2.0, self.p.conv2.1);
             let b1 = &conv1.bias;
             conv3x3_tiled(pad1, hh, wp1, conv1, out1, 8, |tile| {
@@ -864,14 +771,11 @@ impl CpuNetwork {
             }
         }
         if recording {
-            rec.put("norm", vec![batch, g0.tokens(), c0], &rec_norm);
-            rec.put("unflatten", vec![batch, c0, h0, w0], &rec_unflat);
-            rec.put("conv2d0", vec![batch, mid, h0, w0], &rec_conv0);
-            rec.put(
-                "resized.ch0to7",
-                vec![batch, mid.min(8), hh, ww],
-                &rec_resized,
-            );
+            put(trace, &names.norm, vec![batch, g0.tokens(), c0], &rec_norm);
+            put(trace, &names.unflatten, vec![batch, c0, h0, w0], &rec_unflat);
+            put(trace, &names.conv2d0, vec![batch, mid, h0, w0], &rec_conv0);
+            let kept = mid.min(RESIZED_TRACE_CHANNELS);
+            put(trace, &names.resized, vec![batch, kept, hh, ww], &rec_resized);
         }
         depth
     }
@@ -971,9 +875,9 @@ fn window_block_fused(
                 None => blk.qkv.forward(&sc.t, rows, c, &mut sc.qkv),
                 Some((source, kv, norm_kv)) => {
                     gather_norm(Some(source), norm_kv, &mut sc.tk);
-                    blk.qkv
-                        .forward_to(&sc.t, rows, c, &mut sc.qkv, 3 * c, false);
-                    kv.forward_to(&sc.tk, rows, c, &mut sc.qkv[c..], 3 * c, false);
+                    let (qkv, rest) = (&mut sc.qkv, Accumulate::Overwrite);
+                    blk.qkv.forward_to(&sc.t, rows, c, qkv, 3 * c, rest);
+                    kv.forward_to(&sc.tk, rows, c, &mut qkv[c..], 3 * c, rest);
                 }
             }
             sc.o.resize(rows * c, 0.0);
@@ -1040,12 +944,12 @@ fn ffn_fused(norm: &LnParams, f: &Ffn, x: &mut [f32], rows: usize, c: usize) {
             }
             sc.hidden.resize(n * hd, 0.0);
             f.fc1.forward_gelu(&sc.normed, n, c, &mut sc.hidden);
-            f.fc2.forward_to(&sc.hidden, n, hd, xr, c, true);
+            f.fc2.forward_to(&sc.hidden, n, hd, xr, c, Accumulate::Add);
         });
     });
 }
 
-/// `x ← x + fc2(GELU(fc1(LN(x))))` on `ws.x`: with enough rows as one chain of products a
+/// `x ← x + fc2(GELU(fc1(LN(x))))` on [`Value::Running`]: with enough rows as one chain of products a
 /// task, on the tile unit [`super::amx::ffn_rows`] (32 rows a task; [`ffn_fused`] is slower
 /// there, decision 0010), else [`ffn_fused`].
 fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
@@ -1055,19 +959,20 @@ fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
             let normalise = |row: &[f32], out: &mut [f32]| {
                 layer_norm_row(row, &norm.gamma, &norm.beta, norm.eps, out)
             };
-            super::amx::ffn_rows(&mut ws.x, rows, normalise, fc1, first, fc2, second, true);
+            let x = &mut ws.running;
+            super::amx::ffn_rows(x, rows, normalise, fc1, first, fc2, second, Workers::Pool);
         } else {
-            ffn_fused(norm, f, &mut ws.x, rows, c);
+            ffn_fused(norm, f, &mut ws.running, rows, c);
         }
         return;
     }
-    let t = buf(&mut ws.t2, rows * c);
-    layer_norm_parallel(&ws.x, t, rows, c, &norm.gamma, &norm.beta, norm.eps);
+    let t = buf(&mut ws.normed_second, rows * c);
+    layer_norm_parallel(&ws.running, t, rows, c, &norm.gamma, &norm.beta, norm.eps);
     let hd = f.fc1.d_out;
-    let h = buf(&mut ws.hid, rows * hd);
+    let h = buf(&mut ws.hidden, rows * hd);
     f.fc1.forward_gelu(t, rows, c, h);
-    f.fc2
-        .forward_to(h, rows, hd, &mut ws.x[..rows * c], c, true);
+    let x = &mut ws.running[..rows * c];
+    f.fc2.forward_to(h, rows, hd, x, c, Accumulate::Add);
 }
 
 /// `pos [G², C]` viewed as `[C, G, G]`, bicubic (align_corners=False) to the grid, as `[N, C]`
@@ -1159,7 +1064,7 @@ mod tests {
             let mut hidden = vec![0.0; rows * hd];
             f.fc1.forward_gelu(&normed, rows, c, &mut hidden);
             let mut want = x.clone();
-            f.fc2.forward_to(&hidden, rows, hd, &mut want, c, true);
+            f.fc2.forward_to(&hidden, rows, hd, &mut want, c, Accumulate::Add);
             let mut got = x.clone();
             threads::install(|| ffn_fused(&ln, &f, &mut got, rows, c));
             assert!(
@@ -1210,8 +1115,8 @@ mod tests {
                 Some((kv, norm_kv)) => {
                     let mut tk = vec![0.0; s * c];
                     win.gather_norm(&source, batch, c, norm_kv, &mut tk);
-                    blk.qkv.forward_to(&t, s, c, &mut qkv, 3 * c, false);
-                    kv.forward_to(&tk, s, c, &mut qkv[c..], 3 * c, false);
+                    blk.qkv.forward_to(&t, s, c, &mut qkv, 3 * c, Accumulate::Overwrite);
+                    kv.forward_to(&tk, s, c, &mut qkv[c..], 3 * c, Accumulate::Overwrite);
                 }
             }
             let mut o = vec![0.0; s * c];

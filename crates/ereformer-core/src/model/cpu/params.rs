@@ -13,6 +13,7 @@ use super::kernels::LnParams;
 use crate::model::attention::RelativePositionBias;
 use crate::model::ereformer::Ereformer;
 use crate::model::ffn::FeedForward;
+use crate::model::plan::BlockId;
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()
@@ -189,6 +190,19 @@ pub struct Params {
 }
 
 const EPS: f32 = 1e-5;
+
+impl Params {
+    /// The Swin or CASC block `id` names.
+    pub fn block(&self, id: BlockId) -> &Block {
+        match id {
+            BlockId::Encoder { stage, index } => &self.stages[stage][index],
+            BlockId::Bottleneck(j) => &self.resblocks[j],
+            BlockId::Decoder1(j) => &self.decoder1[j],
+            BlockId::Query { decoder, index } => &self.decoders[decoder].queries[index],
+            BlockId::Decoder { decoder, index } => &self.decoders[decoder].blocks[index],
+        }
+    }
+}
 
 fn swin(b: &crate::model::swin::SwinBlock) -> Block {
     let heads = b.attn.heads;

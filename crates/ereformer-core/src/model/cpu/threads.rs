@@ -43,6 +43,15 @@ thread_local! {
     static IN_LOOP: Cell<bool> = const { Cell::new(false) };
 }
 
+/// Who runs a kernel's tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Workers {
+    /// Spread over the pool (when the caller is not already one of its tasks).
+    Pool,
+    /// The calling thread alone: the kernel is itself one task of a parallel loop.
+    Caller,
+}
+
 /// Runs `f` with subnormals flushed to zero on this thread; its parallel loops run on the
 /// native path's pool.
 pub fn install<R>(f: impl FnOnce() -> R) -> R {
@@ -379,17 +388,18 @@ impl Drop for FlushSubnormals {
 
 /// Runs the tasks of a product cut into `row_blocks` blocks of rows × groups of `units` column
 /// units (a group holds a multiple of `multiple` units): `run(row_block, units of the group)`.
-/// With `threads` and at least 2²¹ flops (`flop`), as many tasks as keep every worker busy
-/// twice over, splitting the columns only when the row blocks are too few; else serially.
+/// On the [`Workers::Pool`] and with at least 2²¹ flops (`flop`), as many tasks as keep
+/// every worker busy twice over, splitting the columns only when the row blocks are too few;
+/// else serially.
 pub(super) fn for_each_task(
-    threads: bool,
+    workers: Workers,
     flop: usize,
     row_blocks: usize,
     units: usize,
     multiple: usize,
     run: impl Fn(usize, std::ops::Range<usize>) + Sync,
 ) {
-    let workers = if threads && flop >= 1 << 21 {
+    let workers = if workers == Workers::Pool && flop >= 1 << 21 {
         current_num_threads()
     } else {
         1

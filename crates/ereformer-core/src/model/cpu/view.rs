@@ -11,6 +11,21 @@
 
 use std::marker::PhantomData;
 
+/// What a product does with the block of C it writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Accumulate {
+    /// `C = A·B`: the old values are never read.
+    Overwrite,
+    /// `C += A·B`.
+    Add,
+}
+
+impl Accumulate {
+    pub fn adds(self) -> bool {
+        self == Self::Add
+    }
+}
+
 /// A strided read-only matrix view.
 #[derive(Clone, Copy)]
 pub struct Mat<'a> {
