@@ -18,18 +18,52 @@ fn data(n: usize) -> Vec<f32> {
 
 /// `C = A·B` by one library call on the calling thread (the libraries' own kernels, to set
 /// beside the pre-packed kernel and the pooled `gemm` the engine uses).
-fn library_serial(name: &str, a: &[f32], b: &[f32], c: &mut [f32], (m, k, n): (usize, usize, usize)) {
+fn library_serial(
+    name: &str,
+    a: &[f32],
+    b: &[f32],
+    c: &mut [f32],
+    (m, k, n): (usize, usize, usize),
+) {
     // SAFETY: `a` is m×k, `b` k×n and `c` m×n, row-major and contiguous (the callers size
     // them so).
     unsafe {
         match name {
             "matrixmultiply" => matrixmultiply::sgemm(
-                m, k, n, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), n as isize, 1, 0.0,
-                c.as_mut_ptr(), n as isize, 1,
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr(),
+                k as isize,
+                1,
+                b.as_ptr(),
+                n as isize,
+                1,
+                0.0,
+                c.as_mut_ptr(),
+                n as isize,
+                1,
             ),
             _ => ::gemm::gemm(
-                m, n, k, c.as_mut_ptr(), 1, n as isize, false, a.as_ptr(), 1, k as isize,
-                b.as_ptr(), 1, n as isize, 1.0, 1.0, false, false, false,
+                m,
+                n,
+                k,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                k as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
                 ::gemm::Parallelism::None,
             ),
         }
@@ -56,7 +90,15 @@ fn gemms(c: &mut Criterion) {
             bench.iter(|| packed_gemm(&a, k, m, &pb, &mut out, n, whole))
         });
         group.bench_function(format!("library_pool_{m}x{k}x{n}"), |bench| {
-            bench.iter(|| gemm(Mat::rm(&a, m, k, k), Mat::rm(&b, k, n, n), &mut out, n, whole))
+            bench.iter(|| {
+                gemm(
+                    Mat::rm(&a, m, k, k),
+                    Mat::rm(&b, k, n, n),
+                    &mut out,
+                    n,
+                    whole,
+                )
+            })
         });
         for name in ["matrixmultiply", "gemm"] {
             group.bench_function(format!("{name}_serial_{m}x{k}x{n}"), |bench| {
@@ -138,11 +180,21 @@ fn parts(c: &mut Criterion) {
         parts.push((format!("grvit{i}"), grvit(i), Value::Feature(i), i));
     }
     for stage in 0..3 {
-        parts.push((format!("merge{stage}"), Op::Merge { stage }, Value::Running, stage));
+        parts.push((
+            format!("merge{stage}"),
+            Op::Merge { stage },
+            Value::Running,
+            stage,
+        ));
     }
     for decoder in 0..3 {
         let from = decoder_scale(decoder) + 1;
-        parts.push((format!("split{decoder}"), Op::Split { decoder }, Value::Running, from));
+        parts.push((
+            format!("split{decoder}"),
+            Op::Split { decoder },
+            Value::Running,
+            from,
+        ));
     }
     parts.push(("head".into(), head, Value::Running, 0));
     let mut group = c.benchmark_group("native_parts_256x336");

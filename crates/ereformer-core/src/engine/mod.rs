@@ -459,22 +459,20 @@ impl Engine {
     ) -> Result<Vec<f32>, EngineError> {
         let [b, _, h, w] = dims;
         let shapes = self.state_shapes((b, h, w));
-        let mut state = match std::mem::replace(
-            &mut self.carried,
-            Carried::Host(RecurrentState::default()),
-        ) {
-            Carried::Host(state) if state.fits(shapes) => state,
-            Carried::Host(_) => RecurrentState::default(),
-            Carried::Tensors(state) => {
-                let host = state.to_host().map_err(EngineError::State)?;
-                if host.states.is_some() && !host.fits(shapes) {
-                    return Err(EngineError::State(format!(
-                        "the carried state does not have the shapes {shapes:?}"
-                    )));
+        let mut state =
+            match std::mem::replace(&mut self.carried, Carried::Host(RecurrentState::default())) {
+                Carried::Host(state) if state.fits(shapes) => state,
+                Carried::Host(_) => RecurrentState::default(),
+                Carried::Tensors(state) => {
+                    let host = state.to_host().map_err(EngineError::State)?;
+                    if host.states.is_some() && !host.fits(shapes) {
+                        return Err(EngineError::State(format!(
+                            "the carried state does not have the shapes {shapes:?}"
+                        )));
+                    }
+                    host
                 }
-                host
-            }
-        };
+            };
         let native = self
             .native
             .as_mut()

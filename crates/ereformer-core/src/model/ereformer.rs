@@ -14,13 +14,13 @@ use super::config::EreformerConfig;
 use super::grid::{Grid, MergeLayout, SplitLayout, WindowLayout};
 use super::grvit::Grvit;
 use super::head::Head;
-use super::interpolate::BicubicResize;
+use super::interpolate::{BicubicResize, Corners};
 use super::patch_embed::PatchEmbed;
 use super::patch_merge::PatchMerging;
 use super::patch_split::PatchSplitting;
 use super::plan::{decoder_scale, record_shape, BlockId, Op, Plan, Value, RESIZED_TRACE_CHANNELS};
-use super::swin::SwinBlock;
 use super::step::{RecurrentState, Resolution};
+use super::swin::SwinBlock;
 use super::trace::Trace;
 use crate::weights::{
     param_id_for, Checkpoint, Init, ParamEntry, ParamLayout, RawTensor, Result, TensorValues,
@@ -218,9 +218,7 @@ impl Ereformer {
                         })
                         .collect::<Result<Vec<_>>>()?,
                     blocks: (0..2)
-                        .map(|index| {
-                            swin(BlockId::Decoder { decoder, index }, scale, 4 * c[scale])
-                        })
+                        .map(|index| swin(BlockId::Decoder { decoder, index }, scale, 4 * c[scale]))
                         .collect::<Result<Vec<_>>>()?,
                 })
             })
@@ -365,8 +363,12 @@ impl Ereformer {
                 .zip(grids)
                 .map(|(p, g)| resize_pos_embed(p.val(), g, &device))
                 .collect();
-            let head_resize =
-                BicubicResize::new((grids[0].h, grids[0].w), (height, width), true, &device);
+            let head_resize = BicubicResize::new(
+                (grids[0].h, grids[0].w),
+                (height, width),
+                Corners::Aligned,
+                &device,
+            );
             TensorTables {
                 windows,
                 merges,
@@ -420,8 +422,7 @@ impl Ereformer {
                 }
                 Op::StageNorm { stage } => {
                     let x = values.get(Value::Running).clone();
-                    values.features[*stage] =
-                        Some(self.swin_transformer.norms[*stage].forward(x));
+                    values.features[*stage] = Some(self.swin_transformer.norms[*stage].forward(x));
                 }
                 Op::Merge { stage } => {
                     let merge = self.swin_transformer.stages[*stage]
@@ -434,7 +435,8 @@ impl Ereformer {
                 Op::Grvit { unit, names } => {
                     let i = *unit;
                     let f = values.take(Value::Feature(i));
-                    let o = self.grvits[i].forward(f, values.previous[i].take(), &tables.pos_embeds[i]);
+                    let o =
+                        self.grvits[i].forward(f, values.previous[i].take(), &tables.pos_embeds[i]);
                     Trace::record(t, &names.attention, || super::snapshot(&o.attn));
                     Trace::record(t, &names.output, || super::snapshot(&o.out));
                     Trace::record(t, &names.state, || super::snapshot(&o.state));
@@ -549,7 +551,7 @@ impl StepValues {
 fn resize_pos_embed(pos: Tensor<3>, grid: Grid, device: &Device) -> Tensor<3> {
     let [_, n, c] = pos.dims();
     let g = (n as f64).sqrt().round() as usize;
-    let resize = BicubicResize::new((g, g), (grid.h, grid.w), false, device);
+    let resize = BicubicResize::new((g, g), (grid.h, grid.w), Corners::PixelCentres, device);
     let map = pos.swap_dims(1, 2).reshape([1, c, g, g]);
     resize
         .forward(map)

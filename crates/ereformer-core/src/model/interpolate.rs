@@ -17,13 +17,24 @@ fn cubic_weights(t: f64) -> [f64; 4] {
     [w0, w1, w2, w3]
 }
 
+/// Where the output samples sit on the input axis: PyTorch's `align_corners`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Corners {
+    /// `align_corners=True`: the first and last samples of both axes coincide (the head).
+    Aligned,
+    /// `align_corners=False`: samples at pixel centres, `(dst + ½)·n/m − ½` (the position
+    /// embeddings).
+    PixelCentres,
+}
+
 /// The `[m, n]` matrix resampling a length-`n` axis to length `m` the way
 /// `F.interpolate(mode='bicubic')` does: taps clamped to the border, A = −0.75, no antialias.
-pub fn bicubic_matrix(n: usize, m: usize, align_corners: bool) -> Vec<f32> {
+pub fn bicubic_matrix(n: usize, m: usize, corners: Corners) -> Vec<f32> {
     let mut matrix = vec![0.0f64; m * n];
     if n == 0 {
         return Vec::new();
     }
+    let align_corners = corners == Corners::Aligned;
     let scale = if align_corners {
         if m > 1 {
             (n as f64 - 1.0) / (m as f64 - 1.0)
@@ -65,11 +76,11 @@ impl BicubicResize {
     pub fn new(
         from: (usize, usize),
         to: (usize, usize),
-        align_corners: bool,
+        corners: Corners,
         device: &Device,
     ) -> Self {
-        let rows = bicubic_matrix(from.0, to.0, align_corners);
-        let cols = bicubic_matrix(from.1, to.1, align_corners);
+        let rows = bicubic_matrix(from.0, to.0, corners);
+        let cols = bicubic_matrix(from.1, to.1, corners);
         let rows = Tensor::<2>::from_data(TensorData::new(rows, [to.0, from.0]), device);
         let cols = Tensor::<2>::from_data(TensorData::new(cols, [to.1, from.1]), device);
         Self {
@@ -97,7 +108,7 @@ mod tests {
 
     #[test]
     fn identity_when_sizes_match_without_align() {
-        let m = bicubic_matrix(5, 5, false);
+        let m = bicubic_matrix(5, 5, Corners::PixelCentres);
         for i in 0..5 {
             for j in 0..5 {
                 let expected = if i == j { 1.0 } else { 0.0 };
@@ -112,8 +123,14 @@ mod tests {
 
     #[test]
     fn rows_sum_to_one() {
-        for (n, m, ac) in [(56, 12, false), (12, 48, true), (3, 7, false), (1, 4, true)] {
-            let mat = bicubic_matrix(n, m, ac);
+        let (aligned, centres) = (Corners::Aligned, Corners::PixelCentres);
+        for (n, m, corners) in [
+            (56, 12, centres),
+            (12, 48, aligned),
+            (3, 7, centres),
+            (1, 4, aligned),
+        ] {
+            let mat = bicubic_matrix(n, m, corners);
             for r in 0..m {
                 let s: f32 = mat[r * n..(r + 1) * n].iter().sum();
                 assert!((s - 1.0).abs() < 1e-5, "{n}->{m} row {r}: {s}");
@@ -123,7 +140,7 @@ mod tests {
 
     #[test]
     fn align_corners_keeps_end_points() {
-        let mat = bicubic_matrix(12, 48, true);
+        let mat = bicubic_matrix(12, 48, Corners::Aligned);
         assert!((mat[0] - 1.0).abs() < 1e-6);
         assert!((mat[47 * 12 + 11] - 1.0).abs() < 1e-6);
     }

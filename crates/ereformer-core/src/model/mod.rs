@@ -23,8 +23,8 @@ pub mod trace;
 
 pub use config::{EreformerConfig, Preset};
 pub use ereformer::{Ereformer, TensorTables};
-pub use step::{RecurrentState, Resolution};
 pub use plan::Plan;
+pub use step::{RecurrentState, Resolution};
 pub use trace::{Stage, Trace};
 
 /// The values of a tensor that stays in use, read through a fresh copy.

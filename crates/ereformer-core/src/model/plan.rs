@@ -47,7 +47,9 @@ impl BlockId {
     /// The block's key prefix in the checkpoint (architecture §12); also its trace name.
     pub fn key(self) -> String {
         match self {
-            Self::Encoder { stage, index } => format!("SwinTransformer.stages.{stage}.blocks.{index}"),
+            Self::Encoder { stage, index } => {
+                format!("SwinTransformer.stages.{stage}.blocks.{index}")
+            }
             Self::Bottleneck(j) => format!("resblock_{j}"),
             Self::Decoder1(j) => format!("decoder1_block{j}"),
             Self::Query { decoder, index } => format!("decoder{}_query{index}", decoder + 2),
@@ -119,9 +121,17 @@ pub enum Op {
     /// [`Value::Recurrent`]`(unit)` and the next state.
     Grvit { unit: usize, names: GrvitNames },
     /// `to ← from` at `scale`.
-    Copy { from: Value, to: Value, scale: usize },
+    Copy {
+        from: Value,
+        to: Value,
+        scale: usize,
+    },
     /// `to ← to + from` at `scale`.
-    Add { to: Value, from: Value, scale: usize },
+    Add {
+        to: Value,
+        from: Value,
+        scale: usize,
+    },
     /// PatchSplitting{decoder + 1}: [`Value::Running`] at `3 − decoder` →
     /// [`Value::Upsampled`] at `2 − decoder`.
     Split { decoder: usize },
@@ -166,9 +176,17 @@ impl Plan {
                     scale: stage,
                 });
             }
-            ops.push(record(format!("encoder.stage{stage}.raw"), Value::Running, stage));
+            ops.push(record(
+                format!("encoder.stage{stage}.raw"),
+                Value::Running,
+                stage,
+            ));
             ops.push(Op::StageNorm { stage });
-            ops.push(record(format!("encoder.stage{stage}"), Value::Feature(stage), stage));
+            ops.push(record(
+                format!("encoder.stage{stage}"),
+                Value::Feature(stage),
+                stage,
+            ));
             if stage < 3 {
                 ops.push(Op::Merge { stage });
                 ops.push(record(
@@ -240,7 +258,11 @@ impl Plan {
                 from: Value::Upsampled,
                 scale,
             });
-            ops.push(record(format!("fuse_stage{}", scale + 1), Value::Running, scale));
+            ops.push(record(
+                format!("fuse_stage{}", scale + 1),
+                Value::Running,
+                scale,
+            ));
             for index in 0..2 {
                 block_with_record(&mut ops, BlockId::Decoder { decoder, index }, scale);
             }
@@ -307,7 +329,12 @@ mod tests {
         assert_eq!(names.len(), count, "a trace name used twice");
         // 4 + 1 inputs, 1 + 4·2 + 3 encoder, 4·3 GRViT, 2 + 1 + 2 bottleneck, 3·6 decoder, 5 head.
         assert_eq!(count, 5 + 12 + 12 + 5 + 18 + 5);
-        for want in ["encoder.stage2.down", "GRViT_3.state", "decoder4_query1", "fuse_stage1"] {
+        for want in [
+            "encoder.stage2.down",
+            "GRViT_3.state",
+            "decoder4_query1",
+            "fuse_stage1",
+        ] {
             assert!(names.iter().any(|n| n == want), "{want} missing");
         }
     }
@@ -355,9 +382,27 @@ mod tests {
             "SwinTransformer.stages.2.blocks.5"
         );
         assert!(BlockId::Encoder { stage: 2, index: 5 }.shifted());
-        assert_eq!(BlockId::Query { decoder: 0, index: 1 }.key(), "decoder2_query1");
-        assert!(BlockId::Query { decoder: 0, index: 1 }.shifted());
-        assert_eq!(BlockId::Decoder { decoder: 2, index: 0 }.key(), "decoder4_block0");
+        assert_eq!(
+            BlockId::Query {
+                decoder: 0,
+                index: 1
+            }
+            .key(),
+            "decoder2_query1"
+        );
+        assert!(BlockId::Query {
+            decoder: 0,
+            index: 1
+        }
+        .shifted());
+        assert_eq!(
+            BlockId::Decoder {
+                decoder: 2,
+                index: 0
+            }
+            .key(),
+            "decoder4_block0"
+        );
         assert!(!BlockId::Decoder1(0).shifted());
         assert_eq!(BlockId::Bottleneck(1).key(), "resblock_1");
     }

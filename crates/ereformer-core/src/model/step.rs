@@ -46,7 +46,12 @@ impl<T> Default for RecurrentState<T> {
 }
 
 /// `[B, N_i, C_i]` of the four states for `batch` inputs of `height × width`.
-pub fn state_shapes(batch: usize, height: usize, width: usize, widths: [usize; 4]) -> [[usize; 3]; 4] {
+pub fn state_shapes(
+    batch: usize,
+    height: usize,
+    width: usize,
+    widths: [usize; 4],
+) -> [[usize; 3]; 4] {
     let grids = scale_grids(height, width);
     std::array::from_fn(|i| [batch, grids[i].tokens(), widths[i]])
 }
@@ -86,13 +91,19 @@ impl RecurrentState<Vec<f32>> {
     }
 
     /// The states as tensors of `shapes` on `device` (`None` stays `None`).
-    pub fn to_tensors(&self, shapes: [[usize; 3]; 4], device: &Device) -> Result<RecurrentState, String> {
+    pub fn to_tensors(
+        &self,
+        shapes: [[usize; 3]; 4],
+        device: &Device,
+    ) -> Result<RecurrentState, String> {
         let Some(states) = &self.states else {
             return Ok(RecurrentState::default());
         };
         if !self.fits(shapes) {
             let found: Vec<usize> = states.iter().map(Vec::len).collect();
-            return Err(format!("states of {found:?} values do not have the shapes {shapes:?}"));
+            return Err(format!(
+                "states of {found:?} values do not have the shapes {shapes:?}"
+            ));
         }
         let tensors = std::array::from_fn(|i| {
             Tensor::<3>::from_data(TensorData::new(states[i].clone(), shapes[i]), device)
@@ -127,6 +138,10 @@ mod tests {
         assert!(!host.fits(other));
         assert!(host.to_tensors(other, &Device::flex()).is_err());
         let empty = RecurrentState::<Vec<f32>>::default();
-        assert!(empty.to_tensors(shapes, &Device::flex()).unwrap().states.is_none());
+        assert!(empty
+            .to_tensors(shapes, &Device::flex())
+            .unwrap()
+            .states
+            .is_none());
     }
 }

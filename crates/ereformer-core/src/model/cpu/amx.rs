@@ -41,7 +41,7 @@
 //! state (Linux `arch_prctl`).
 
 use super::isa::tile_unit_available;
-use super::kernels::Epilogue;
+use super::kernels::{Epilogue, Phase};
 use super::threads::{for_each_task, Workers};
 use super::view::Accumulate;
 use super::view::BlockMut;
@@ -678,7 +678,11 @@ unsafe fn multiply_rows(
             ldc,
             rows,
         );
-        epilogue.apply(true, BlockMut::from_raw(ct, rows, cols, ldc), col0);
+        epilogue.apply(
+            Phase::BeforeProduct,
+            BlockMut::from_raw(ct, rows, cols, ldc),
+            col0,
+        );
         if rows == ROWS && cols == 32 {
             kernel(b0, b1, ct, ldc * 4, accumulate);
         } else {
@@ -697,7 +701,11 @@ unsafe fn multiply_rows(
                 std::ptr::copy_nonoverlapping(e.add(r * 32), ct.add(r * ldc), cols);
             }
         }
-        epilogue.apply(false, BlockMut::from_raw(ct, rows, cols, ldc), col0);
+        epilogue.apply(
+            Phase::AfterProduct,
+            BlockMut::from_raw(ct, rows, cols, ldc),
+            col0,
+        );
     }
 }
 
@@ -1199,7 +1207,11 @@ mod tests {
             len,
             &mut got,
             n,
-            if accumulate { Accumulate::Add } else { Accumulate::Overwrite },
+            if accumulate {
+                Accumulate::Add
+            } else {
+                Accumulate::Overwrite
+            },
             Epilogue::None,
             Workers::Pool,
         );
@@ -1308,10 +1320,7 @@ mod tests {
                     .iter()
                     .zip(&want)
                     .all(|(g, w)| g.to_bits() == w.to_bits());
-                assert!(
-                    same,
-                    "{m} rows of {c} → {hd}, biases {biases}, {threads:?}"
-                );
+                assert!(same, "{m} rows of {c} → {hd}, biases {biases}, {threads:?}");
                 assert_ne!(got, x, "the FFN added nothing");
             }
         }

@@ -6,6 +6,7 @@ use std::cell::RefCell;
 use super::threads;
 
 use super::gemm::gemm_serial;
+use super::isa::{vector, Vector};
 use super::kernels::{layer_norm_row, softmax_in_place, softmax_row, LnParams};
 use super::view::{Accumulate, Mat};
 use crate::model::grid::{relative_position_index, WindowTables, PAD_SLOT};
@@ -567,19 +568,17 @@ fn window_heads_d32(
     bias: &[f32],
     mask: Option<&[f32]>,
 ) {
-    #[cfg(target_arch = "x86_64")]
-    match super::isa::isa() {
-        // SAFETY: `isa()` reported AVX-512; the kernel checks its slice bounds.
-        super::isa::Isa::Avx512 | super::isa::Isa::Amx => {
-            return unsafe { window_heads_d32_avx512(base, o, m, c, heads, scale, bias, mask) }
-        }
-        // SAFETY: `isa()` reported AVX2 and FMA; the kernel checks its slice bounds.
-        super::isa::Isa::Avx2 => {
-            return unsafe { window_heads_d32_avx2(base, o, m, c, heads, scale, bias, mask) }
-        }
-        super::isa::Isa::Portable => {}
+    match vector() {
+        // SAFETY: `vector()` reported AVX-512; the kernel checks its slice bounds.
+        #[cfg(target_arch = "x86_64")]
+        Vector::Avx512 => unsafe {
+            window_heads_d32_avx512(base, o, m, c, heads, scale, bias, mask)
+        },
+        // SAFETY: `vector()` reported AVX2 and FMA; the kernel checks its slice bounds.
+        #[cfg(target_arch = "x86_64")]
+        Vector::Avx2 => unsafe { window_heads_d32_avx2(base, o, m, c, heads, scale, bias, mask) },
+        _ => window_heads_d32_portable(base, o, m, c, heads, scale, bias, mask),
     }
-    window_heads_d32_portable(base, o, m, c, heads, scale, bias, mask)
 }
 
 thread_local! {
@@ -613,8 +612,18 @@ pub fn window_attention(
         bias,
         mask,
         windows_per_batch,
-        true,
+        WindowKernel::Best,
     )
+}
+
+/// Which kernel attends within a window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WindowKernel {
+    /// [`window_attention_one`]: register-tiled where the window fits, else per-head products.
+    Best,
+    /// Always the per-head products (what the register-tiled kernels are tested against).
+    #[cfg_attr(not(test), allow(dead_code))]
+    Products,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -628,7 +637,7 @@ fn attention_impl(
     bias: &[f32],
     mask: Option<&[f32]>,
     windows_per_batch: usize,
-    specialised: bool,
+    kernel: WindowKernel,
 ) {
     let rs = 3 * c;
     threads::for_each_chunk_mut(&mut out[..total_windows * m * c], m * c, |w, o| {
@@ -637,10 +646,9 @@ fn attention_impl(
             let wi = w % windows_per_batch;
             &mk[wi * m * m..(wi + 1) * m * m]
         });
-        if specialised {
-            window_attention_one(base, o, m, c, heads, bias, mask)
-        } else {
-            attend_with_gemms(base, o, m, c, heads, bias, mask)
+        match kernel {
+            WindowKernel::Best => window_attention_one(base, o, m, c, heads, bias, mask),
+            WindowKernel::Products => attend_with_gemms(base, o, m, c, heads, bias, mask),
         }
     });
 }
@@ -766,7 +774,7 @@ mod tests {
                 window_heads_d32(&qkv, &mut got[1], mm, c, heads, 0.17, bias, mk);
                 // … and the AVX2 kernel, whenever the CPU can run it.
                 #[cfg(target_arch = "x86_64")]
-                if crate::model::cpu::isa::detected() >= crate::model::cpu::isa::Isa::Avx2 {
+                if crate::model::cpu::isa::detected().vector() >= Vector::Avx2 {
                     // SAFETY: AVX2 and FMA were detected.
                     unsafe {
                         window_heads_d32_avx2(&qkv, &mut got[2], mm, c, heads, 0.17, bias, mk)
@@ -778,7 +786,7 @@ mod tests {
                 got[2].clone_from(&want);
                 // … and the AVX-512 kernel.
                 #[cfg(target_arch = "x86_64")]
-                if crate::model::cpu::isa::detected() >= crate::model::cpu::isa::Isa::Avx512 {
+                if crate::model::cpu::isa::detected().vector() >= Vector::Avx512 {
                     // SAFETY: AVX-512 was detected.
                     unsafe {
                         window_heads_d32_avx512(&qkv, &mut got[3], mm, c, heads, 0.17, bias, mk)
@@ -815,9 +823,11 @@ mod tests {
         for mk in [None, Some(&mask[..])] {
             let mut a = vec![0.0; windows * m * c];
             let mut b = vec![0.0; windows * m * c];
-            attention_impl(&qkv, &mut a, windows, m, c, heads, &bias, mk, windows, true);
+            let best = WindowKernel::Best;
+            attention_impl(&qkv, &mut a, windows, m, c, heads, &bias, mk, windows, best);
+            let products = WindowKernel::Products;
             attention_impl(
-                &qkv, &mut b, windows, m, c, heads, &bias, mk, windows, false,
+                &qkv, &mut b, windows, m, c, heads, &bias, mk, windows, products,
             );
             let diff = a
                 .iter()

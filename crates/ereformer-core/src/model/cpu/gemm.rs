@@ -7,8 +7,8 @@
 //! or for narrow outputs sarah-quinones' `gemm`, whose kernels are faster there (decision
 //! 0013). Both libraries pick AVX-512 / AVX2+FMA kernels by run-time detection.
 
-use super::isa::{isa, Isa};
-use super::kernels::Epilogue;
+use super::isa::{uses_tile_unit, vector, Vector};
+use super::kernels::{Epilogue, Phase};
 use super::threads::{self, for_each_task, SharedMut, Workers};
 use super::view::{Accumulate, BlockMut, Mat};
 
@@ -228,7 +228,7 @@ impl PackedB {
         }
     }
 
-    /// Packs for the tile unit when [`isa`] is [`Isa::Amx`] and the product is wide enough
+    /// Packs for the tile unit when [`uses_tile_unit`] and the product is wide enough
     /// to repay splitting its activations into bf16 parts ([`TILES_MIN_COLS`]), else as
     /// [`PackedB::new`]. The products will use its rows in whole segments of `segment` rows
     /// (which divides `k`).
@@ -240,10 +240,10 @@ impl PackedB {
         }
     }
 
-    /// Packs for the tile unit when [`isa`] is [`Isa::Amx`] (in segments of `segment` rows,
+    /// Packs for the tile unit when [`uses_tile_unit`] (in segments of `segment` rows,
     /// which must divide `k`), else as [`PackedB::new`].
     fn on_tile_unit(w: &[f32], k: usize, n: usize, segment: usize) -> Self {
-        if isa() == Isa::Amx && segment > 0 && k % segment == 0 {
+        if uses_tile_unit() && segment > 0 && k % segment == 0 {
             Self {
                 store: Store::Tiles(super::amx::TilePanels::new(w, k, n, segment)),
                 k,
@@ -263,7 +263,7 @@ impl PackedB {
     }
 
     /// Packs the stacked taps `[k·k·cin, cout]` of a convolution: on the tile unit (in
-    /// segments of `cin`, one per tap) whenever [`isa`] is [`Isa::Amx`], whatever the width:
+    /// segments of `cin`, one per tap) whenever [`uses_tile_unit`], whatever the width:
     /// each input pixel is split once for all nine taps ([`super::amx::conv3x3_rows`]), so
     /// even the head's 32 output channels repay it. Else as [`PackedB::new`].
     pub fn for_convolution(w: &[f32], k: usize, n: usize, cin: usize) -> Self {
@@ -617,8 +617,8 @@ unsafe fn micro_avx512<const PANELS: usize>(
 }
 
 /// Rows of one micro-tile at `level`.
-fn tile_rows(level: Isa) -> usize {
-    if level == Isa::Avx512 {
+fn tile_rows(level: Vector) -> usize {
+    if level == Vector::Avx512 {
         MR512
     } else {
         MR
@@ -631,7 +631,7 @@ fn tile_rows(level: Isa) -> usize {
 /// starts `panel_stride` later.
 #[allow(clippy::too_many_arguments)]
 fn tile(
-    level: Isa,
+    level: Vector,
     a: &[f32],
     lda: usize,
     bp: &[f32],
@@ -647,9 +647,9 @@ fn tile(
     assert!(a.len() > (rows - 1) * lda + k - 1);
     assert!(bp.len() >= (panels - 1) * panel_stride + k * NB);
     #[cfg(target_arch = "x86_64")]
-    if level == Isa::Avx512 {
+    if level == Vector::Avx512 {
         let (a, bp, c) = (a.as_ptr(), bp.as_ptr(), c.as_mut_ptr());
-        // SAFETY: `isa()` reported AVX-512; the slices hold the rows and panel rows the kernel
+        // SAFETY: the level is `vector()`'s or below, so the CPU has AVX-512; the slices hold the rows and panel rows the kernel
         // reads (asserted above), and it writes exactly the block `c` owns.
         unsafe {
             if panels == 2 {
@@ -677,8 +677,8 @@ fn tile(
         );
     }
     #[cfg(target_arch = "x86_64")]
-    if level == Isa::Avx2 {
-        // SAFETY: `isa()` reported AVX2 and FMA; `a` and `bp` as asserted above; the kernel
+    if level == Vector::Avx2 {
+        // SAFETY: the level is `vector()`'s or below, so the CPU has AVX2 and FMA; `a` and `bp` as asserted above; the kernel
         // writes exactly the block `c` owns.
         unsafe {
             micro_avx2(
@@ -756,8 +756,8 @@ pub fn packed_gemm_rows(
             }
         }
         let mut block = BlockMut::new(c, m, n, ldc);
-        epilogue.apply(true, block.reborrow(), 0);
-        epilogue.apply(false, block, 0);
+        epilogue.apply(Phase::BeforeProduct, block.reborrow(), 0);
+        epilogue.apply(Phase::AfterProduct, block, 0);
         return;
     }
     let panels_f32 = match &pb.store {
@@ -768,10 +768,9 @@ pub fn packed_gemm_rows(
         }
         Store::Panels(panels) => panels,
     };
-    // The vector kernels' level (AMX ranks above AVX-512 but has no f32 kernels of its own).
-    let level = isa().min(Isa::Avx512);
+    let level = vector();
     // AVX-512 tiles span two panels; a task's panel group then holds whole pairs.
-    let pair = if level == Isa::Avx512 { 2 } else { 1 };
+    let pair = if level == Vector::Avx512 { 2 } else { 1 };
     let mr = tile_rows(level);
     let panels = n.div_ceil(NB);
     let row_blocks = m.div_ceil(MC);
@@ -791,7 +790,7 @@ pub fn packed_gemm_rows(
             let mut block =
                 unsafe { BlockMut::from_raw(cptr.at(r0 * ldc + p * NB), rows, cols, ldc) };
             // The epilogue on the whole row block × panel span at once (48 × 32 floats, in L1).
-            epilogue.apply(true, block.reborrow(), p * NB);
+            epilogue.apply(Phase::BeforeProduct, block.reborrow(), p * NB);
             let mut r = 0;
             while r < rows {
                 let tr = mr.min(rows - r);
@@ -810,7 +809,7 @@ pub fn packed_gemm_rows(
                 );
                 r += tr;
             }
-            epilogue.apply(false, block, p * NB);
+            epilogue.apply(Phase::AfterProduct, block, p * NB);
             p += span;
         }
     };
@@ -1051,14 +1050,14 @@ mod tests {
             .map(|i| ((i * 5) % 31) as f32 * 0.03 - 0.45)
             .collect();
         let gate = Linear::with_segments(w.clone(), None, 2 * d, n, d);
-        assert_eq!(gate.weight.on_tiles(), isa() == Isa::Amx);
+        assert_eq!(gate.weight.on_tiles(), uses_tile_unit());
         // The 96-wide layers of the first stage are the narrowest on the tile unit.
         let at = |cols: usize| {
             Linear::new(w[..2 * d * cols].to_vec(), None, 2 * d, cols)
                 .weight
                 .on_tiles()
         };
-        assert_eq!(at(TILES_MIN_COLS), isa() == Isa::Amx);
+        assert_eq!(at(TILES_MIN_COLS), uses_tile_unit());
         assert!(!at(TILES_MIN_COLS - 32));
         assert_eq!(gate.weight.unpack(), w);
         let mut want = vec![0.0; m * n];
@@ -1143,9 +1142,9 @@ mod tests {
         let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.2 - 0.4).collect();
         let pb = PackedB::new(&b, k, n);
         let stride = k * NB;
-        let levels: Vec<Isa> = [Isa::Avx2, Isa::Avx512]
+        let levels: Vec<Vector> = [Vector::Avx2, Vector::Avx512]
             .into_iter()
-            .filter(|&l| l <= isa())
+            .filter(|&l| l <= vector())
             .collect();
         for level in levels {
             for rows in 1..=tile_rows(level) {
@@ -1158,7 +1157,7 @@ mod tests {
                             let block = BlockMut::new(&mut want[r0 * n..], tr, cols, n);
                             let a = &a[r0 * k..];
                             tile(
-                                Isa::Portable,
+                                Vector::Portable,
                                 a,
                                 k,
                                 pb.panels(),

@@ -10,10 +10,10 @@
 use super::threads::{self, Workers};
 
 use super::gemm::packed_gemm_rows;
-use super::view::Accumulate;
 use super::kernels::dispatch;
 use super::params::ConvTaps;
-use crate::model::interpolate::bicubic_matrix;
+use super::view::Accumulate;
+use crate::model::interpolate::{bicubic_matrix, Corners};
 
 /// A 1-D resampling with at most four taps per output (PyTorch bicubic).
 #[derive(Debug, Clone)]
@@ -25,8 +25,8 @@ pub struct Taps {
 impl Taps {
     /// From the same f32 matrix the burn path multiplies by (so both paths use identical
     /// weights): the non-zero entries of each row.
-    pub fn new(n_in: usize, n_out: usize, align_corners: bool) -> Self {
-        let matrix = bicubic_matrix(n_in, n_out, align_corners);
+    pub fn new(n_in: usize, n_out: usize, corners: Corners) -> Self {
+        let matrix = bicubic_matrix(n_in, n_out, corners);
         let mut index = Vec::with_capacity(n_out);
         let mut weight = Vec::with_capacity(n_out);
         for row in matrix.chunks(n_in.max(1)).take(n_out) {
@@ -196,7 +196,11 @@ pub fn conv3x3_tiled(
                     tile,
                     cout,
                     // The first tap writes the tile, the others add to it.
-                    if t > 0 { Accumulate::Add } else { Accumulate::Overwrite },
+                    if t > 0 {
+                        Accumulate::Add
+                    } else {
+                        Accumulate::Overwrite
+                    },
                     super::kernels::Epilogue::None,
                     Workers::Caller,
                 );

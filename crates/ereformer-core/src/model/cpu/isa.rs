@@ -5,6 +5,12 @@
 //! has is picked on first use. `EREFORMER_CPU_ISA` (`amx`, `avx512`, `avx2` or `portable`)
 //! caps it, so the slower paths can be measured, tested and used as a workaround on the same
 //! machine; a level the CPU lacks is never chosen.
+//!
+//! One mechanism selects a kernel's version: a `match` on [`vector`] (the [`Vector`] level,
+//! chosen once per process), written out by hand where the versions are hand-written and
+//! expanded by `kernels::dispatch!` where one body is compiled for each level. Kernels that
+//! take the level as an argument (the GEMM tiles, so tests can run every level) get it from
+//! [`vector`] once per call at their entry point.
 
 use std::sync::OnceLock;
 
@@ -22,7 +28,24 @@ pub enum Isa {
     Amx,
 }
 
+/// The level of the vector kernels: [`Isa`] with [`Isa::Amx`] counted as AVX-512 (the tile
+/// unit multiplies the linear layers' operands; every other kernel runs on the vector units).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Vector {
+    Portable,
+    Avx2,
+    Avx512,
+}
+
 impl Isa {
+    pub fn vector(self) -> Vector {
+        match self {
+            Isa::Portable => Vector::Portable,
+            Isa::Avx2 => Vector::Avx2,
+            Isa::Avx512 | Isa::Amx => Vector::Avx512,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Isa::Portable => "portable",
@@ -132,6 +155,16 @@ pub fn isa() -> Isa {
     })
 }
 
+/// The vector kernels' level for this process: [`isa`]'s.
+pub fn vector() -> Vector {
+    isa().vector()
+}
+
+/// Whether the linear layers' products run on the tile unit ([`super::amx`]).
+pub fn uses_tile_unit() -> bool {
+    isa() == Isa::Amx
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -145,5 +178,7 @@ mod tests {
         assert_eq!(Isa::parse("sse9"), None);
         assert!(Isa::Portable < Isa::Avx2 && Isa::Avx2 < Isa::Avx512 && Isa::Avx512 < Isa::Amx);
         assert!(isa() <= detected());
+        assert_eq!(Isa::Amx.vector(), Vector::Avx512);
+        assert!(Vector::Portable < Vector::Avx2 && Vector::Avx2 < Vector::Avx512);
     }
 }

@@ -1,13 +1,15 @@
 //! Element-wise and row kernels of the native CPU path: layer norm, exact (erf) GELU, softmax,
 //! φ = ELU + 1, sigmoid, and their parallel drivers.
 //!
-//! Most bodies are plain loops written so that LLVM vectorises them, compiled three times
-//! (baseline x86-64, AVX2+FMA, AVX-512) by [`dispatch`]; the layer norm and the GELU have
-//! hand-written AVX-512 versions where the compiler's did not keep the fused multiply-adds.
-//! The level is picked once at run time ([`super::isa`]), so binaries still run on CPUs
-//! without AVX-512. Products' epilogues ([`Epilogue`]) live here too: they are element-wise
-//! passes over one task's block of a product's output.
+//! Two kinds of bodies: loops written so that LLVM vectorises them, compiled for each level
+//! (baseline x86-64, AVX2+FMA, AVX-512) by [`dispatch`]; and hand-written AVX-512 intrinsics
+//! for the layer norm and the GELU, where the compiler's loops did not keep the fused
+//! multiply-adds (the other levels run the loops). Either way the version is selected by
+//! matching on [`super::isa::vector`], so binaries still run on CPUs without AVX-512.
+//! Products' epilogues ([`Epilogue`]) live here too: they are element-wise passes over one
+//! task's block of a product's output.
 
+use super::isa::{vector, Vector};
 use super::threads;
 use super::view::BlockMut;
 
@@ -24,14 +26,12 @@ macro_rules! dispatch {
                 unsafe fn v4($($arg: $ty),*) { inner($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn v3($($arg: $ty),*) { inner($($arg),*) }
-                match $crate::model::cpu::isa::isa() {
-                    // SAFETY: `isa()` never reports a level the CPU lacks.
-                    $crate::model::cpu::isa::Isa::Avx512 | $crate::model::cpu::isa::Isa::Amx => {
-                        return unsafe { v4($($arg),*) }
-                    }
+                match $crate::model::cpu::isa::vector() {
+                    // SAFETY: `vector()` never reports a level the CPU lacks.
+                    $crate::model::cpu::isa::Vector::Avx512 => return unsafe { v4($($arg),*) },
                     // SAFETY: as above.
-                    $crate::model::cpu::isa::Isa::Avx2 => return unsafe { v3($($arg),*) },
-                    $crate::model::cpu::isa::Isa::Portable => {}
+                    $crate::model::cpu::isa::Vector::Avx2 => return unsafe { v3($($arg),*) },
+                    $crate::model::cpu::isa::Vector::Portable => {}
                 }
             }
             inner($($arg),*)
@@ -210,12 +210,12 @@ pub struct LnParams {
 
 /// Layer norm of one row into `out` (biased variance, two passes).
 pub fn layer_norm_row(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if super::isa::isa() >= super::isa::Isa::Avx512 {
-        // SAFETY: `isa()` reported AVX-512; the kernel checks its bounds.
-        return unsafe { layer_norm_row_avx512(x, gamma, beta, eps, out) };
+    match vector() {
+        // SAFETY: `vector()` reported AVX-512; the kernel checks its bounds.
+        #[cfg(target_arch = "x86_64")]
+        Vector::Avx512 => unsafe { layer_norm_row_avx512(x, gamma, beta, eps, out) },
+        _ => layer_norm_row_loops(x, gamma, beta, eps, out),
     }
-    layer_norm_row_loops(x, gamma, beta, eps, out)
 }
 
 /// [`layer_norm_row`] with AVX-512 intrinsics: each pass over the row sums into two 16-lane
@@ -338,12 +338,12 @@ pub fn bias_gelu_rows(x: BlockMut, b: Option<&[f32]>) {
         b.map_or(0, <[f32]>::len),
         x.cols()
     );
-    #[cfg(target_arch = "x86_64")]
-    if super::isa::isa() >= super::isa::Isa::Avx512 {
-        // SAFETY: `isa()` reported AVX-512; the bias covers the block's columns (asserted).
-        return unsafe { bias_gelu_rows_avx512(x, b) };
+    match vector() {
+        // SAFETY: `vector()` reported AVX-512; the bias covers the block's columns (asserted).
+        #[cfg(target_arch = "x86_64")]
+        Vector::Avx512 => unsafe { bias_gelu_rows_avx512(x, b) },
+        _ => bias_gelu_rows_loops(x, b),
     }
-    bias_gelu_rows_loops(x, b)
 }
 
 /// [`bias_gelu_rows`] with AVX-512 intrinsics: [`gelu`] with erf's polynomials evaluated by
@@ -447,6 +447,13 @@ pub enum Epilogue<'a> {
     BiasFirst(&'a [f32]),
 }
 
+/// When an epilogue's part runs, relative to the product into the same block.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    BeforeProduct,
+    AfterProduct,
+}
+
 impl Epilogue<'_> {
     /// Panics unless a bias covers the product's `n` columns.
     pub(super) fn check(&self, n: usize) {
@@ -455,16 +462,18 @@ impl Epilogue<'_> {
         }
     }
 
-    /// Applies the part that comes before the product (`before`) or after it to the block
-    /// `c` of C, whose first column is column `col0` of the product.
-    pub(super) fn apply(self, before: bool, c: BlockMut, col0: usize) {
+    /// Applies the part that comes at `phase` to the block `c` of C, whose first column is
+    /// column `col0` of the product.
+    pub(super) fn apply(self, phase: Phase, c: BlockMut, col0: usize) {
         let cols = c.cols();
-        match (self, before) {
-            (Self::BiasFirst(b), true) | (Self::Bias(b), false) => {
+        match (self, phase) {
+            (Self::BiasFirst(b), Phase::BeforeProduct) | (Self::Bias(b), Phase::AfterProduct) => {
                 add_rows(c, &b[col0..col0 + cols])
             }
-            (Self::BiasGelu(b), false) => bias_gelu_rows(c, Some(&b[col0..col0 + cols])),
-            (Self::Gelu, false) => bias_gelu_rows(c, None),
+            (Self::BiasGelu(b), Phase::AfterProduct) => {
+                bias_gelu_rows(c, Some(&b[col0..col0 + cols]))
+            }
+            (Self::Gelu, Phase::AfterProduct) => bias_gelu_rows(c, None),
             _ => {}
         }
     }
@@ -518,7 +527,7 @@ mod tests {
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn vector_exp_is_the_scalar_one_bit_for_bit() {
-        if super::super::isa::detected() < super::super::isa::Isa::Avx512 {
+        if super::super::isa::detected().vector() < Vector::Avx512 {
             return;
         }
         let mut xs: Vec<f32> = (0..4000).map(|i| -95.0 + i as f32 * 0.0471).collect();

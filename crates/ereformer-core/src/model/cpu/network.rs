@@ -20,7 +20,7 @@ use super::threads::Workers;
 use super::view::{Accumulate, BlockMut, Mat};
 use crate::model::ereformer::Ereformer;
 use crate::model::grid::{Grid, WindowTables};
-use crate::model::interpolate::bicubic_matrix;
+use crate::model::interpolate::{bicubic_matrix, Corners};
 use crate::model::plan::{
     record_shape, GrvitNames, HeadNames, Op, Plan, Value, RESIZED_TRACE_CHANNELS,
 };
@@ -207,8 +207,8 @@ impl CpuNetwork {
             HostTables {
                 windows,
                 pos_embeds,
-                head_rows: Taps::new(grids[0].h, height, true),
-                head_cols: Taps::new(grids[0].w, width, true),
+                head_rows: Taps::new(grids[0].h, height, Corners::Aligned),
+                head_cols: Taps::new(grids[0].w, width, Corners::Aligned),
             }
         })
     }
@@ -429,7 +429,8 @@ impl CpuNetwork {
                 norm_kv.eps,
             );
             let rows = buf(&mut ws.qkv_tokens, n * 3 * c);
-            blk.qkv.forward_to(t, n, c, rows, 3 * c, Accumulate::Overwrite);
+            blk.qkv
+                .forward_to(t, n, c, rows, 3 * c, Accumulate::Overwrite);
             kv.forward_to(tk, n, c, &mut rows[c..], 3 * c, Accumulate::Overwrite);
             let mut fill = blk.qkv.bias_or_zero();
             fill.extend(kv.bias_or_zero());
@@ -444,7 +445,8 @@ impl CpuNetwork {
             let tk = buf(&mut ws.normed_second, s * c);
             win.gather_norm(&ws.recurrent[scale], batch, c, norm_kv, tk);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
-            blk.qkv.forward_to(t, s, c, qkv, 3 * c, Accumulate::Overwrite);
+            blk.qkv
+                .forward_to(t, s, c, qkv, 3 * c, Accumulate::Overwrite);
             kv.forward_to(tk, s, c, &mut qkv[c..], 3 * c, Accumulate::Overwrite);
             self.attend_and_project(blk, batch, win, ws);
         }
@@ -603,7 +605,8 @@ impl CpuNetwork {
         layer_norm_parallel(s, t2, rows, c, &p.norm2.gamma, &p.norm2.beta, p.norm2.eps);
         let qkv = buf(&mut ws.qkv, rows * 3 * c);
         p.qkv_input.forward(t, rows, c, qkv);
-        p.qkv_state.forward_to(t2, rows, c, qkv, 3 * c, Accumulate::Add);
+        p.qkv_state
+            .forward_to(t2, rows, c, qkv, 3 * c, Accumulate::Add);
         threads::for_each_chunk_mut(qkv, 3 * c * 16, |_, chunk| {
             chunk
                 .chunks_mut(3 * c)
@@ -772,10 +775,20 @@ impl CpuNetwork {
         }
         if recording {
             put(trace, &names.norm, vec![batch, g0.tokens(), c0], &rec_norm);
-            put(trace, &names.unflatten, vec![batch, c0, h0, w0], &rec_unflat);
+            put(
+                trace,
+                &names.unflatten,
+                vec![batch, c0, h0, w0],
+                &rec_unflat,
+            );
             put(trace, &names.conv2d0, vec![batch, mid, h0, w0], &rec_conv0);
             let kept = mid.min(RESIZED_TRACE_CHANNELS);
-            put(trace, &names.resized, vec![batch, kept, hh, ww], &rec_resized);
+            put(
+                trace,
+                &names.resized,
+                vec![batch, kept, hh, ww],
+                &rec_resized,
+            );
         }
         depth
     }
@@ -978,8 +991,8 @@ fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
 /// `pos [G², C]` viewed as `[C, G, G]`, bicubic (align_corners=False) to the grid, as `[N, C]`
 /// (architecture §5), with the same f32 resampling matrices as the burn path.
 fn resize_pos_embed(pos: &[f32], g: usize, grid: Grid, c: usize) -> Vec<f32> {
-    let ry = bicubic_matrix(g, grid.h, false);
-    let rx = bicubic_matrix(g, grid.w, false);
+    let ry = bicubic_matrix(g, grid.h, Corners::PixelCentres);
+    let rx = bicubic_matrix(g, grid.w, Corners::PixelCentres);
     // First along x: tmp[gy, X, c] = Σ_gx rx[X, gx] pos[gy·G + gx, c].
     let mut tmp = vec![0.0f32; g * grid.w * c];
     for gy in 0..g {
@@ -1064,7 +1077,8 @@ mod tests {
             let mut hidden = vec![0.0; rows * hd];
             f.fc1.forward_gelu(&normed, rows, c, &mut hidden);
             let mut want = x.clone();
-            f.fc2.forward_to(&hidden, rows, hd, &mut want, c, Accumulate::Add);
+            f.fc2
+                .forward_to(&hidden, rows, hd, &mut want, c, Accumulate::Add);
             let mut got = x.clone();
             threads::install(|| ffn_fused(&ln, &f, &mut got, rows, c));
             assert!(
@@ -1115,7 +1129,8 @@ mod tests {
                 Some((kv, norm_kv)) => {
                     let mut tk = vec![0.0; s * c];
                     win.gather_norm(&source, batch, c, norm_kv, &mut tk);
-                    blk.qkv.forward_to(&t, s, c, &mut qkv, 3 * c, Accumulate::Overwrite);
+                    blk.qkv
+                        .forward_to(&t, s, c, &mut qkv, 3 * c, Accumulate::Overwrite);
                     kv.forward_to(&tk, s, c, &mut qkv[c..], 3 * c, Accumulate::Overwrite);
                 }
             }
