@@ -205,7 +205,7 @@ fn parts(c: &mut Criterion) {
         group.bench_function(name.as_str(), |b| {
             b.iter(|| {
                 ws.set(*source, &values);
-                net.run_part(ops, &input, dims, &mut state, &res, &mut ws)
+                net.run(ops, &input, dims, &mut state, &res, &mut ws, None)
             })
         });
     }

@@ -18,7 +18,9 @@ use super::interpolate::{BicubicResize, Corners};
 use super::patch_embed::PatchEmbed;
 use super::patch_merge::PatchMerging;
 use super::patch_split::PatchSplitting;
-use super::plan::{decoder_scale, record_shape, BlockId, Op, Plan, Value, RESIZED_TRACE_CHANNELS};
+use super::plan::{
+    decoder_scale, record_shape, BlockId, Op, Plan, Value, ValueSlots, RESIZED_TRACE_CHANNELS,
+};
 use super::step::{RecurrentState, Resolution};
 use super::swin::SwinBlock;
 use super::trace::Trace;
@@ -407,22 +409,31 @@ impl Ereformer {
             match op {
                 Op::PatchEmbed => {
                     let input = values.input.take().expect("the plan embeds the input once");
-                    values.running = Some(self.swin_transformer.patch_embed.forward(input));
+                    values.set(
+                        Value::Running,
+                        self.swin_transformer.patch_embed.forward(input),
+                    );
                 }
                 Op::Swin { block, scale } => {
                     let x = values.take(Value::Running);
                     let window = tables.window(*scale, block.shifted());
-                    values.running = Some(self.swin_block(*block).forward(x, window));
+                    values.set(Value::Running, self.swin_block(*block).forward(x, window));
                 }
                 Op::Cross { block, scale } => {
                     let q = values.take(Value::Running);
                     let kv = values.get(Value::Recurrent(*scale)).clone();
                     let window = tables.window(*scale, block.shifted());
-                    values.running = Some(self.cross_block(*block).forward(q, kv, window));
+                    values.set(
+                        Value::Running,
+                        self.cross_block(*block).forward(q, kv, window),
+                    );
                 }
                 Op::StageNorm { stage } => {
                     let x = values.get(Value::Running).clone();
-                    values.features[*stage] = Some(self.swin_transformer.norms[*stage].forward(x));
+                    values.set(
+                        Value::Feature(*stage),
+                        self.swin_transformer.norms[*stage].forward(x),
+                    );
                 }
                 Op::Merge { stage } => {
                     let merge = self.swin_transformer.stages[*stage]
@@ -430,7 +441,7 @@ impl Ereformer {
                         .as_ref()
                         .expect("stages 0–2 merge");
                     let x = values.take(Value::Running);
-                    values.running = Some(merge.forward(x, &tables.merges[*stage]));
+                    values.set(Value::Running, merge.forward(x, &tables.merges[*stage]));
                 }
                 Op::Grvit { unit, names } => {
                     let i = *unit;
@@ -440,22 +451,22 @@ impl Ereformer {
                     Trace::record(t, &names.attention, || super::snapshot(&o.attn));
                     Trace::record(t, &names.output, || super::snapshot(&o.out));
                     Trace::record(t, &names.state, || super::snapshot(&o.state));
-                    values.recurrent[i] = Some(o.out);
+                    values.set(Value::Recurrent(i), o.out);
                     values.next[i] = Some(o.state);
                 }
                 Op::Copy { from, to, .. } => {
                     let x = values.get(*from).clone();
-                    *values.slot(*to) = Some(x);
+                    values.set(*to, x);
                 }
                 Op::Add { to, from, .. } => {
                     let other = values.get(*from).clone();
                     let x = values.take(*to);
-                    *values.slot(*to) = Some(x + other);
+                    values.set(*to, x + other);
                 }
                 Op::Split { decoder } => {
                     let y = values.take(Value::Running);
                     let split = &self.decoders[*decoder].split;
-                    values.upsampled = Some(split.forward(y, &tables.splits[*decoder]));
+                    values.set(Value::Upsampled, split.forward(y, &tables.splits[*decoder]));
                 }
                 Op::Head { names } => {
                     let y = values.take(Value::Running);
@@ -510,10 +521,7 @@ impl Ereformer {
 #[derive(Default)]
 struct StepValues {
     input: Option<Tensor<4>>,
-    running: Option<Tensor<3>>,
-    features: [Option<Tensor<3>>; 4],
-    recurrent: [Option<Tensor<3>>; 4],
-    upsampled: Option<Tensor<3>>,
+    tokens: ValueSlots<Option<Tensor<3>>>,
     /// The carried states, each taken by its GRViT unit.
     previous: [Option<Tensor<3>>; 4],
     next: [Option<Tensor<3>>; 4],
@@ -521,28 +529,22 @@ struct StepValues {
 }
 
 impl StepValues {
-    fn slot(&mut self, value: Value) -> &mut Option<Tensor<3>> {
-        match value {
-            Value::Running => &mut self.running,
-            Value::Feature(i) => &mut self.features[i],
-            Value::Recurrent(i) => &mut self.recurrent[i],
-            Value::Upsampled => &mut self.upsampled,
-            Value::Input | Value::PositionEmbedding(_) => {
-                unreachable!("{value:?} is not a token value the plan writes")
-            }
-        }
-    }
-
     fn get(&mut self, value: Value) -> &Tensor<3> {
-        self.slot(value)
+        self.tokens
+            .slot(value)
             .as_ref()
             .unwrap_or_else(|| unreachable!("the plan reads {value:?} before writing it"))
     }
 
     fn take(&mut self, value: Value) -> Tensor<3> {
-        self.slot(value)
+        self.tokens
+            .slot(value)
             .take()
             .unwrap_or_else(|| unreachable!("the plan reads {value:?} before writing it"))
+    }
+
+    fn set(&mut self, value: Value, tensor: Tensor<3>) {
+        *self.tokens.slot(value) = Some(tensor);
     }
 }
 

@@ -28,6 +28,32 @@ pub enum Value {
     Upsampled,
 }
 
+/// One `T` per token value of a step ([`Value::Running`], [`Value::Feature`],
+/// [`Value::Recurrent`], [`Value::Upsampled`]): where a backend keeps them.
+#[derive(Debug, Default)]
+pub struct ValueSlots<T> {
+    pub running: T,
+    pub features: [T; 4],
+    pub recurrent: [T; 4],
+    pub upsampled: T,
+}
+
+impl<T> ValueSlots<T> {
+    /// The slot of `value`. The input and the position embeddings are not held here: a plan
+    /// only reads them.
+    pub fn slot(&mut self, value: Value) -> &mut T {
+        match value {
+            Value::Running => &mut self.running,
+            Value::Feature(i) => &mut self.features[i],
+            Value::Recurrent(i) => &mut self.recurrent[i],
+            Value::Upsampled => &mut self.upsampled,
+            Value::Input | Value::PositionEmbedding(_) => {
+                unreachable!("{value:?} is read by a plan, never written")
+            }
+        }
+    }
+}
+
 /// A Swin or CASC block of the checkpoint.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BlockId {

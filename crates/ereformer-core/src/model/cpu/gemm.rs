@@ -125,6 +125,8 @@ unsafe fn serial_product(
     let (m, k, n) = (a.rows, a.cols, b.cols);
     let accumulate = accumulate.adds();
     match library {
+        // SAFETY (both arms): this function's contract; each library reads the views of A
+        // and B and writes the m × n block of C at `c`, nothing else.
         Library::MatrixMultiply => unsafe {
             matrixmultiply::sgemm(
                 m,

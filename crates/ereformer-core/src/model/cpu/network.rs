@@ -22,7 +22,7 @@ use crate::model::ereformer::Ereformer;
 use crate::model::grid::{Grid, WindowTables};
 use crate::model::interpolate::{bicubic_matrix, Corners};
 use crate::model::plan::{
-    record_shape, GrvitNames, HeadNames, Op, Plan, Value, RESIZED_TRACE_CHANNELS,
+    record_shape, GrvitNames, HeadNames, Op, Plan, Value, ValueSlots, RESIZED_TRACE_CHANNELS,
 };
 use crate::model::step::{state_shapes, RecurrentState, Resolution};
 use crate::model::trace::Trace;
@@ -43,14 +43,8 @@ pub struct HostTables {
 /// grow, so after the first step at a size nothing more is allocated.
 #[derive(Debug, Default)]
 pub struct Workspace {
-    /// [`Value::Running`]: the activation the layers hand on, `[B·N, C]`.
-    running: Vec<f32>,
-    /// [`Value::Feature`]`(i)`: encoder stage `i`'s normalised output.
-    features: [Vec<f32>; 4],
-    /// [`Value::Recurrent`]`(i)`: GRViT_i's output.
-    recurrent: [Vec<f32>; 4],
-    /// [`Value::Upsampled`]: the decoder scale's PatchSplitting output.
-    upsampled: Vec<f32>,
+    /// The plan's token values, `[B·N, C]` rows each.
+    values: ValueSlots<Vec<f32>>,
     /// The patch embedding's im2col rows `[B·N_0, Cin·16]`, then its product before the norm.
     patches: Vec<f32>,
     embedded: Vec<f32>,
@@ -87,9 +81,10 @@ pub struct Workspace {
 impl Workspace {
     /// Total capacity of every scratch buffer, in f32 elements.
     pub fn capacity(&self) -> usize {
+        let v = &self.values;
         let single = [
-            &self.running,
-            &self.upsampled,
+            &v.running,
+            &v.upsampled,
             &self.patches,
             &self.embedded,
             &self.normed,
@@ -110,30 +105,21 @@ impl Workspace {
             &self.head_conv1,
         ];
         single.iter().map(|v| v.capacity()).sum::<usize>()
-            + self
-                .features
+            + v.features
                 .iter()
-                .chain(&self.recurrent)
+                .chain(&v.recurrent)
                 .map(Vec::capacity)
                 .sum::<usize>()
     }
 
-    /// Sets a token value of the plan (`values` as `[B·N, C]` rows), for [`CpuNetwork::run_part`].
+    /// Sets a token value of the plan (`values` as `[B·N, C]` rows), for [`CpuNetwork::run`].
     pub fn set(&mut self, value: Value, values: &[f32]) {
         buf(self.value(value), values.len()).copy_from_slice(values);
     }
 
     /// The buffer holding a token value of the plan.
     fn value(&mut self, value: Value) -> &mut Vec<f32> {
-        match value {
-            Value::Running => &mut self.running,
-            Value::Feature(i) => &mut self.features[i],
-            Value::Recurrent(i) => &mut self.recurrent[i],
-            Value::Upsampled => &mut self.upsampled,
-            Value::Input | Value::PositionEmbedding(_) => {
-                unreachable!("{value:?} is not a value the workspace holds")
-            }
-        }
+        self.values.slot(value)
     }
 }
 
@@ -230,28 +216,14 @@ impl CpuNetwork {
         ws: &mut Workspace,
         trace: Option<&mut Trace>,
     ) -> Vec<f32> {
-        let ops = &self.plan.ops;
-        super::threads::install(|| self.execute(ops, input, dims, state, res, ws, trace))
+        self.run(&self.plan.ops, input, dims, state, res, ws, trace)
     }
 
-    /// Runs `ops`, a part of a step's plan, on the values the workspace holds (set them with
-    /// [`Workspace::set`]); returns the depth if the part ends with the head (else nothing).
-    /// Benchmarks time the network's parts this way.
+    /// Runs `ops`, the plan or a part of it, on the values the workspace holds (a part's
+    /// inputs set with [`Workspace::set`]); returns the depth if the ops end with the head
+    /// (else nothing). Benchmarks time the network's parts this way.
     #[allow(clippy::too_many_arguments)]
-    pub fn run_part(
-        &self,
-        ops: &[Op],
-        input: &[f32],
-        dims: [usize; 4],
-        state: &mut RecurrentState<Vec<f32>>,
-        res: &Resolution<HostTables>,
-        ws: &mut Workspace,
-    ) -> Vec<f32> {
-        super::threads::install(|| self.execute(ops, input, dims, state, res, ws, None))
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn execute(
+    pub fn run(
         &self,
         ops: &[Op],
         input: &[f32],
@@ -261,86 +233,96 @@ impl CpuNetwork {
         ws: &mut Workspace,
         mut trace: Option<&mut Trace>,
     ) -> Vec<f32> {
-        let [batch, cin, h, w] = dims;
-        assert_eq!(cin, self.p.in_chans, "input channels");
-        assert_eq!((h, w), (res.height, res.width), "resolution");
-        assert_eq!(input.len(), batch * cin * h * w, "input length");
-        let shapes = self.state_shapes(batch, h, w);
-        if state.states.is_none() {
-            *state = RecurrentState::zeros(shapes);
-        }
-        assert!(state.fits(shapes), "state size");
-        let states = state.states.as_mut().expect("states set above");
-        let t = &mut trace;
-        let (c, g) = (self.p.widths, res.grids);
-        // Token rows `[B, N_s, C_s]` at `scale`, in floats.
-        let len = |scale: usize| batch * g[scale].tokens() * c[scale];
-        let mut depth = Vec::new();
-        Trace::begin(t);
-        for op in ops {
-            match op {
-                Op::PatchEmbed => self.patch_embed(input, dims, g[0], ws),
-                Op::Swin { block, scale } => {
-                    let win = &res.tables.windows[*scale][block.shifted() as usize];
-                    self.swin_block(self.p.block(*block), batch, win, ws)
-                }
-                Op::Cross { block, scale } => {
-                    let win = &res.tables.windows[*scale][block.shifted() as usize];
-                    self.cross_block(self.p.block(*block), batch, *scale, win, ws)
-                }
-                Op::StageNorm { stage } => {
-                    let norm = &self.p.norms[*stage];
-                    let f = buf(&mut ws.features[*stage], len(*stage));
-                    let rows = batch * g[*stage].tokens();
-                    let (gamma, beta) = (&norm.gamma, &norm.beta);
-                    layer_norm_parallel(&ws.running, f, rows, c[*stage], gamma, beta, norm.eps);
-                }
-                Op::Merge { stage } => self.merge(*stage, batch, g[*stage], ws),
-                Op::Grvit { unit, names } => {
-                    let i = *unit;
-                    let n = g[i].tokens();
-                    let s = &mut states[i];
-                    self.grvit(i, batch, n, s, &res.tables.pos_embeds[i], ws, names, t);
-                }
-                Op::Copy { from, to, scale } => {
-                    let source = std::mem::take(ws.value(*from));
-                    let n = len(*scale);
-                    buf(ws.value(*to), n).copy_from_slice(&source[..n]);
-                    *ws.value(*from) = source;
-                }
-                Op::Add { to, from, scale } => {
-                    let source = std::mem::take(ws.value(*from));
-                    let n = len(*scale);
-                    add_assign_parallel(&mut ws.value(*to)[..n], &source[..n]);
-                    *ws.value(*from) = source;
-                }
-                Op::Split { decoder } => {
-                    let to = crate::model::plan::decoder_scale(*decoder);
-                    self.split(*decoder, batch, g[to + 1], g[to], ws)
-                }
-                Op::Head { names } => {
-                    depth = self.head(batch, res, ws, names, t);
-                    put(t, &names.depth, vec![batch, 1, h, w], &depth);
-                }
-                Op::Record { name, value, scale } => {
-                    if Trace::wants_tensors(t) {
-                        let shape = record_shape(*value, *scale, dims, &g, c);
-                        match value {
-                            Value::Input => put(t, name, shape, input),
-                            Value::PositionEmbedding(i) => {
-                                put(t, name, shape, &res.tables.pos_embeds[*i])
-                            }
-                            other => {
-                                let n = len(*scale);
-                                put(t, name, shape, &ws.value(*other)[..n])
+        super::threads::install(move || {
+            let [batch, cin, h, w] = dims;
+            assert_eq!(cin, self.p.in_chans, "input channels");
+            assert_eq!((h, w), (res.height, res.width), "resolution");
+            assert_eq!(input.len(), batch * cin * h * w, "input length");
+            let shapes = self.state_shapes(batch, h, w);
+            if state.states.is_none() {
+                *state = RecurrentState::zeros(shapes);
+            }
+            assert!(state.fits(shapes), "state size");
+            let states = state.states.as_mut().expect("states set above");
+            let t = &mut trace;
+            let (c, g) = (self.p.widths, res.grids);
+            // Token rows `[B, N_s, C_s]` at `scale`, in floats.
+            let len = |scale: usize| batch * g[scale].tokens() * c[scale];
+            let mut depth = Vec::new();
+            Trace::begin(t);
+            for op in ops {
+                match op {
+                    Op::PatchEmbed => self.patch_embed(input, dims, g[0], ws),
+                    Op::Swin { block, scale } => {
+                        let win = &res.tables.windows[*scale][block.shifted() as usize];
+                        self.swin_block(self.p.block(*block), batch, win, ws)
+                    }
+                    Op::Cross { block, scale } => {
+                        let win = &res.tables.windows[*scale][block.shifted() as usize];
+                        self.cross_block(self.p.block(*block), batch, *scale, win, ws)
+                    }
+                    Op::StageNorm { stage } => {
+                        let norm = &self.p.norms[*stage];
+                        let f = buf(&mut ws.values.features[*stage], len(*stage));
+                        let rows = batch * g[*stage].tokens();
+                        let (gamma, beta) = (&norm.gamma, &norm.beta);
+                        layer_norm_parallel(
+                            &ws.values.running,
+                            f,
+                            rows,
+                            c[*stage],
+                            gamma,
+                            beta,
+                            norm.eps,
+                        );
+                    }
+                    Op::Merge { stage } => self.merge(*stage, batch, g[*stage], ws),
+                    Op::Grvit { unit, names } => {
+                        let i = *unit;
+                        let n = g[i].tokens();
+                        let s = &mut states[i];
+                        self.grvit(i, batch, n, s, &res.tables.pos_embeds[i], ws, names, t);
+                    }
+                    Op::Copy { from, to, scale } => {
+                        let source = std::mem::take(ws.value(*from));
+                        let n = len(*scale);
+                        buf(ws.value(*to), n).copy_from_slice(&source[..n]);
+                        *ws.value(*from) = source;
+                    }
+                    Op::Add { to, from, scale } => {
+                        let source = std::mem::take(ws.value(*from));
+                        let n = len(*scale);
+                        add_assign_parallel(&mut ws.value(*to)[..n], &source[..n]);
+                        *ws.value(*from) = source;
+                    }
+                    Op::Split { decoder } => {
+                        let to = crate::model::plan::decoder_scale(*decoder);
+                        self.split(*decoder, batch, g[to + 1], g[to], ws)
+                    }
+                    Op::Head { names } => {
+                        depth = self.head(batch, res, ws, names, t);
+                        put(t, &names.depth, vec![batch, 1, h, w], &depth);
+                    }
+                    Op::Record { name, value, scale } => {
+                        if Trace::wants_tensors(t) {
+                            let shape = record_shape(*value, *scale, dims, &g, c);
+                            match value {
+                                Value::Input => put(t, name, shape, input),
+                                Value::PositionEmbedding(i) => {
+                                    put(t, name, shape, &res.tables.pos_embeds[*i])
+                                }
+                                other => {
+                                    let n = len(*scale);
+                                    put(t, name, shape, &ws.value(*other)[..n])
+                                }
                             }
                         }
                     }
+                    Op::EndStage(stage) => Trace::end(t, *stage, || {}),
                 }
-                Op::EndStage(stage) => Trace::end(t, *stage, || {}),
             }
-        }
-        depth
+            depth
+        })
     }
 
     /// 4×4 stride-4 convolution over the zero-padded input (im2col + GEMM), then its LN →
@@ -371,7 +353,7 @@ impl CpuNetwork {
         let embedded = buf(&mut ws.embedded, rows * c0);
         self.p.embed.forward(patches, rows, k, embedded);
         let norm = &self.p.embed_norm;
-        let x = buf(&mut ws.running, rows * c0);
+        let x = buf(&mut ws.values.running, rows * c0);
         layer_norm_parallel(embedded, x, rows, c0, &norm.gamma, &norm.beta, norm.eps);
     }
 
@@ -384,17 +366,17 @@ impl CpuNetwork {
             let n = batch * win.grid.tokens();
             let t = buf(&mut ws.normed, n * c);
             let ln = &blk.norm1;
-            layer_norm_parallel(&ws.running, t, n, c, &ln.gamma, &ln.beta, ln.eps);
+            layer_norm_parallel(&ws.values.running, t, n, c, &ln.gamma, &ln.beta, ln.eps);
             let rows = buf(&mut ws.qkv_tokens, n * 3 * c);
             blk.qkv.forward(t, n, c, rows);
             let fill = blk.qkv.bias_or_zero();
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
             self.attend_and_project(blk, batch, win, ws);
         } else if let Some(group) = fused_window_group(batch, win) {
-            window_block_fused(blk, batch, win, &mut ws.running, None, group);
+            window_block_fused(blk, batch, win, &mut ws.values.running, None, group);
         } else {
             let t = buf(&mut ws.normed, s * c);
-            win.gather_norm(&ws.running, batch, c, &blk.norm1, t);
+            win.gather_norm(&ws.values.running, batch, c, &blk.norm1, t);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
             blk.qkv.forward(t, s, c, qkv);
             self.attend_and_project(blk, batch, win, ws);
@@ -417,10 +399,18 @@ impl CpuNetwork {
         if win.mostly_padded() {
             let n = batch * win.grid.tokens();
             let (ln_q, t) = (&blk.norm1, buf(&mut ws.normed, n * c));
-            layer_norm_parallel(&ws.running, t, n, c, &ln_q.gamma, &ln_q.beta, ln_q.eps);
+            layer_norm_parallel(
+                &ws.values.running,
+                t,
+                n,
+                c,
+                &ln_q.gamma,
+                &ln_q.beta,
+                ln_q.eps,
+            );
             let tk = buf(&mut ws.normed_second, n * c);
             layer_norm_parallel(
-                &ws.recurrent[scale],
+                &ws.values.recurrent[scale],
                 tk,
                 n,
                 c,
@@ -437,13 +427,13 @@ impl CpuNetwork {
             win.gather(rows, batch, 3 * c, &fill, buf(&mut ws.qkv, s * 3 * c));
             self.attend_and_project(blk, batch, win, ws);
         } else if let Some(group) = fused_window_group(batch, win) {
-            let cross = Some((&ws.recurrent[scale][..], kv, norm_kv));
-            window_block_fused(blk, batch, win, &mut ws.running, cross, group);
+            let cross = Some((&ws.values.recurrent[scale][..], kv, norm_kv));
+            window_block_fused(blk, batch, win, &mut ws.values.running, cross, group);
         } else {
             let t = buf(&mut ws.normed, s * c);
-            win.gather_norm(&ws.running, batch, c, &blk.norm1, t);
+            win.gather_norm(&ws.values.running, batch, c, &blk.norm1, t);
             let tk = buf(&mut ws.normed_second, s * c);
-            win.gather_norm(&ws.recurrent[scale], batch, c, norm_kv, tk);
+            win.gather_norm(&ws.values.recurrent[scale], batch, c, norm_kv, tk);
             let qkv = buf(&mut ws.qkv, s * 3 * c);
             blk.qkv
                 .forward_to(t, s, c, qkv, 3 * c, Accumulate::Overwrite);
@@ -483,11 +473,11 @@ impl CpuNetwork {
             win.scatter(o, batch, c, o_tokens);
             let a = buf(&mut ws.projected, n * c);
             blk.proj.forward(o_tokens, n, c, a);
-            add_assign_parallel(&mut ws.running[..n * c], a);
+            add_assign_parallel(&mut ws.values.running[..n * c], a);
         } else {
             let a = buf(&mut ws.projected, s * c);
             blk.proj.forward(o, s, c, a);
-            win.scatter_add(a, batch, c, &mut ws.running);
+            win.scatter_add(a, batch, c, &mut ws.values.running);
         }
     }
 
@@ -499,7 +489,7 @@ impl CpuNetwork {
         let rows = batch * out.tokens();
         let merge = &self.p.merges[i];
         let t = buf(&mut ws.normed, rows * 4 * c);
-        let x = &ws.running;
+        let x = &ws.values.running;
         threads::for_each_chunk_mut(t, 4 * c, |row, dst| {
             let (b, tok) = (row / out.tokens(), row % out.tokens());
             let (r, cc) = (tok / out.w, tok % out.w);
@@ -528,7 +518,7 @@ impl CpuNetwork {
                 );
             });
         });
-        let x = buf(&mut ws.running, rows * 2 * c);
+        let x = buf(&mut ws.values.running, rows * 2 * c);
         merge.reduction.forward(t, rows, 4 * c, x);
     }
 
@@ -540,8 +530,8 @@ impl CpuNetwork {
         let cout = split.increase.d_out / 4;
         let rows_in = batch * from.tokens();
         let y = buf(&mut ws.split_product, rows_in * 4 * cout);
-        split.increase.forward(&ws.running, rows_in, cin, y);
-        let u = buf(&mut ws.upsampled, batch * to.tokens() * cout);
+        split.increase.forward(&ws.values.running, rows_in, cin, y);
+        let u = buf(&mut ws.values.upsampled, batch * to.tokens() * cout);
         let (kept_h, kept_w) = (to.h / 2, to.w / 2);
         let y = &*y;
         threads::for_each_chunk_mut(u, cout, |row, dst| {
@@ -589,9 +579,9 @@ impl CpuNetwork {
         let (c, heads) = (p.dim, p.heads);
         let d = c / heads;
         let rows = batch * n;
-        let f = &ws.features[i][..rows * c];
+        let f = &ws.values.features[i][..rows * c];
         // xp = x + P.
-        let xp = buf(&mut ws.recurrent[i], rows * c);
+        let xp = buf(&mut ws.values.recurrent[i], rows * c);
         threads::for_each_chunk_mut(xp, c, |row, o| {
             let x = &f[row * c..][..c];
             let pr = &pos[(row % n) * c..][..c];
@@ -645,7 +635,7 @@ impl CpuNetwork {
         let a = buf(&mut ws.projected, rows * c);
         p.proj.forward(o, rows, c, a);
         // out = xp + a.
-        let out = &mut ws.recurrent[i][..rows * c];
+        let out = &mut ws.values.recurrent[i][..rows * c];
         add_assign_parallel(out, a);
         // u = σ(gate([x ; s])), s' = s(1 − u) + a·u.
         let gate = buf(&mut ws.gate, rows * c);
@@ -663,10 +653,15 @@ impl CpuNetwork {
         let shape = || vec![batch, n, c];
         put(trace, &names.attention, shape(), a);
         // The MLP on the output, in place: the FFN works on the running value's buffer.
-        std::mem::swap(&mut ws.running, &mut ws.recurrent[i]);
+        std::mem::swap(&mut ws.values.running, &mut ws.values.recurrent[i]);
         ffn(&p.norm3, &p.mlp, rows, c, ws);
-        std::mem::swap(&mut ws.running, &mut ws.recurrent[i]);
-        put(trace, &names.output, shape(), &ws.recurrent[i][..rows * c]);
+        std::mem::swap(&mut ws.values.running, &mut ws.values.recurrent[i]);
+        put(
+            trace,
+            &names.output,
+            shape(),
+            &ws.values.recurrent[i][..rows * c],
+        );
         put(trace, &names.state, shape(), s);
     }
 
@@ -697,7 +692,7 @@ impl CpuNetwork {
         let mut rec_conv0 = Vec::new();
         let mut rec_resized = Vec::new();
         for b in 0..batch {
-            let y = &ws.running[b * g0.tokens() * c0..(b + 1) * g0.tokens() * c0];
+            let y = &ws.values.running[b * g0.tokens() * c0..(b + 1) * g0.tokens() * c0];
             let norm = &self.p.head_norm;
             let pad0 = buf(&mut ws.head_normed, (h0 + 3) * wp0 * c0);
             pad0.fill(0.0);
@@ -972,19 +967,27 @@ fn ffn(norm: &LnParams, f: &Ffn, rows: usize, c: usize, ws: &mut Workspace) {
             let normalise = |row: &[f32], out: &mut [f32]| {
                 layer_norm_row(row, &norm.gamma, &norm.beta, norm.eps, out)
             };
-            let x = &mut ws.running;
+            let x = &mut ws.values.running;
             super::amx::ffn_rows(x, rows, normalise, fc1, first, fc2, second, Workers::Pool);
         } else {
-            ffn_fused(norm, f, &mut ws.running, rows, c);
+            ffn_fused(norm, f, &mut ws.values.running, rows, c);
         }
         return;
     }
     let t = buf(&mut ws.normed_second, rows * c);
-    layer_norm_parallel(&ws.running, t, rows, c, &norm.gamma, &norm.beta, norm.eps);
+    layer_norm_parallel(
+        &ws.values.running,
+        t,
+        rows,
+        c,
+        &norm.gamma,
+        &norm.beta,
+        norm.eps,
+    );
     let hd = f.fc1.d_out;
     let h = buf(&mut ws.hidden, rows * hd);
     f.fc1.forward_gelu(t, rows, c, h);
-    let x = &mut ws.running[..rows * c];
+    let x = &mut ws.values.running[..rows * c];
     f.fc2.forward_to(h, rows, hd, x, c, Accumulate::Add);
 }
 
