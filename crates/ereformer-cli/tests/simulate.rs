@@ -133,3 +133,75 @@ fn simulate_sets_and_bad_options() {
     }
     assert!(!dir.path().join("bad.mcap").exists());
 }
+
+/// Runs `ereformer simulate -o OUT TINY ARGS --json` and returns its summaries and stderr.
+fn simulate_json(out: &std::path::Path, args: &[&str]) -> (Value, String) {
+    let run = ereformer()
+        .arg("simulate")
+        .arg("-o")
+        .arg(out)
+        .args(TINY)
+        .args(args)
+        .arg("--json")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr).into_owned();
+    assert!(run.status.success(), "{args:?}: {stderr}");
+    (serde_json::from_slice(&run.stdout).unwrap(), stderr)
+}
+
+#[test]
+fn simulate_scenes_street_room_and_mixed() {
+    let dir = tempfile::tempdir().unwrap();
+    // --scene street is the default, byte for byte.
+    let (default, street) = (
+        dir.path().join("default.mcap"),
+        dir.path().join("street.mcap"),
+    );
+    let (json, _) = simulate_json(&default, &[]);
+    assert_eq!(json[0]["scene"], "street");
+    simulate_json(&street, &["--scene", "street"]);
+    assert!(std::fs::read(&default).unwrap() == std::fs::read(&street).unwrap());
+
+    let room = dir.path().join("room.mcap");
+    let (json, stderr) = simulate_json(&room, &["--scene", "room"]);
+    assert_eq!(json[0]["scene"], "room", "{json}");
+    assert!(stderr.contains("1 sequence (room)"), "{stderr}");
+    assert!(json[0]["events"].as_u64().unwrap() > 0);
+    assert!(std::fs::read(&room).unwrap() != std::fs::read(&default).unwrap());
+    // --speed sets the room's pace too; without it the room walks at its own (0.8 m/s).
+    let counts =
+        |j: &Value| ["events", "on", "off", "rendered_frames"].map(|k| j[0][k].as_u64().unwrap());
+    let (same, _) = simulate_json(
+        &dir.path().join("same.mcap"),
+        &["--scene", "room", "--speed", "0.8"],
+    );
+    assert_eq!(counts(&same), counts(&json));
+    let (fast, _) = simulate_json(
+        &dir.path().join("fast.mcap"),
+        &["--scene", "room", "--speed", "1.1"],
+    );
+    assert_ne!(counts(&fast), counts(&json));
+
+    // Mixed: seeds 3, 4, 5 are a room, a street, a room.
+    let set = dir.path().join("set");
+    let (json, stderr) = simulate_json(&set, &["--scene", "mixed", "--sequences", "3"]);
+    let kinds: Vec<_> = json
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["scene"].as_str().unwrap().to_owned())
+        .collect();
+    assert_eq!(kinds, ["room", "street", "room"]);
+    assert!(stderr.contains("(1 street, 2 room)"), "{stderr}");
+    assert!(std::fs::read(set.join("seq_0000.mcap")).unwrap() == std::fs::read(&room).unwrap());
+
+    let bad = ereformer()
+        .arg("simulate")
+        .arg("-o")
+        .arg(dir.path().join("bad.mcap"))
+        .args(["--scene", "attic"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+}

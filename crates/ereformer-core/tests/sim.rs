@@ -1,14 +1,16 @@
 //! The simulator end to end: its files are deterministic, their events look like a sensor's,
 //! and the project's own readers take them (EventReader, `info`, the evaluator's depth scan).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
 use ereformer_core::eval::inputs::{evaluate_mcaps, scan_depth_topic, McapPairing};
 use ereformer_core::eval::{EvalConfig, Metric};
 use ereformer_core::events::{file_info, Event, EventReader, InfoOptions, ReaderOptions};
-use ereformer_core::sim::{simulate, simulate_sequences, RosProfile, SimConfig, SimError};
+use ereformer_core::sim::{
+    simulate, simulate_sequences, RosProfile, SceneKind, SimConfig, SimError, SimSummary,
+};
 
 fn tiny(seed: u64) -> SimConfig {
     let mut c = SimConfig {
@@ -22,8 +24,20 @@ fn tiny(seed: u64) -> SimConfig {
     c
 }
 
-fn run(config: &SimConfig, path: &Path) -> ereformer_core::sim::SimSummary {
+fn run(config: &SimConfig, path: &Path) -> SimSummary {
     simulate(config, path, false, &mut |_| {}, &AtomicBool::new(false)).unwrap()
+}
+
+fn run_set(config: &SimConfig, dir: &Path, count: usize) -> Vec<SimSummary> {
+    simulate_sequences(
+        config,
+        dir,
+        count,
+        false,
+        &mut |_| {},
+        &AtomicBool::new(false),
+    )
+    .unwrap()
 }
 
 fn read_events(path: &Path) -> (Vec<Event>, (u32, u32)) {
@@ -181,15 +195,7 @@ fn sets_of_sequences_and_refusals() {
     let out = dir.path().join("set");
     let mut config = tiny(10);
     config.duration_s = 0.1;
-    let s = simulate_sequences(
-        &config,
-        &out,
-        2,
-        false,
-        &mut |_| {},
-        &AtomicBool::new(false),
-    )
-    .unwrap();
+    let s = run_set(&config, &out, 2);
     assert_eq!(s.len(), 2);
     assert_eq!((s[0].seed, s[1].seed), (10, 11));
     assert!(out.join("seq_0000.mcap").is_file() && out.join("seq_0001.mcap").is_file());
@@ -218,4 +224,157 @@ fn sets_of_sequences_and_refusals() {
         Err(SimError::Config(_))
     ));
     assert!(!dir.path().join("x.mcap").exists());
+}
+
+/// FNV-1a over every message's topic, log time and payload: the data of a file, without its
+/// metadata record.
+fn messages_fingerprint(path: &Path) -> u64 {
+    let bytes = std::fs::read(path).unwrap();
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut eat = |b: &[u8]| {
+        for &x in b {
+            h = (h ^ x as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    for msg in mcap::MessageStream::new(&bytes).unwrap() {
+        let msg = msg.unwrap();
+        eat(msg.channel.topic.as_bytes());
+        eat(&msg.log_time.to_le_bytes());
+        eat(&msg.data);
+    }
+    h
+}
+
+#[test]
+fn street_data_is_what_it_was_before_rooms() {
+    // The street's code path and its draws from the seed's stream are unchanged by the
+    // indoor scenes: these are the counts and the message fingerprint of `tiny(5)` made by
+    // the simulator before rooms existed (the metadata record gained a `scene` key).
+    let dir = tempfile::tempdir().unwrap();
+    let (default, street) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
+    let s = run(&tiny(5), &default);
+    assert_eq!(
+        (s.events, s.on, s.off, s.rendered_frames, s.event_messages),
+        (6276, 2846, 3430, 61, 300)
+    );
+    assert_eq!(messages_fingerprint(&default), 0x96f5_18e8_c2b3_228b);
+    assert_eq!(s.scene, SceneKind::Street);
+    let mut explicit = tiny(5);
+    explicit.scene_kind = SceneKind::Street;
+    run(&explicit, &street);
+    assert!(std::fs::read(&default).unwrap() == std::fs::read(&street).unwrap());
+    // Options of the room do not touch a street.
+    explicit.room.width_m = (5.0, 5.0);
+    explicit.room.trajectory.speed = 1.1;
+    run(&explicit, &dir.path().join("c.mcap"));
+    assert_eq!(
+        messages_fingerprint(&dir.path().join("c.mcap")),
+        0x96f5_18e8_c2b3_228b
+    );
+}
+
+fn tiny_room(seed: u64) -> SimConfig {
+    SimConfig {
+        scene_kind: SceneKind::Room,
+        ..tiny(seed)
+    }
+}
+
+fn metadata(path: &Path) -> BTreeMap<String, String> {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let index = summary
+        .metadata_indexes
+        .iter()
+        .find(|m| m.name == "ereformer_sim")
+        .unwrap();
+    mcap::read::metadata(&bytes, index).unwrap().metadata
+}
+
+#[test]
+fn rooms_are_deterministic_and_recorded_as_rooms() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b, c) = (
+        dir.path().join("a.mcap"),
+        dir.path().join("b.mcap"),
+        dir.path().join("c.mcap"),
+    );
+    let s = run(&tiny_room(5), &a);
+    run(&tiny_room(5), &b);
+    run(&tiny_room(6), &c);
+    assert_eq!(s.scene, SceneKind::Room);
+    assert!(s.events > 1000, "{} events", s.events);
+    let (a_bytes, b_bytes, c_bytes) = (
+        std::fs::read(&a).unwrap(),
+        std::fs::read(&b).unwrap(),
+        std::fs::read(&c).unwrap(),
+    );
+    assert!(a_bytes == b_bytes, "same seed, different bytes");
+    assert!(a_bytes != c_bytes, "different seeds, same bytes");
+    // Not the street of the same seed.
+    let street = dir.path().join("street.mcap");
+    run(&tiny(5), &street);
+    assert_ne!(messages_fingerprint(&a), messages_fingerprint(&street));
+
+    let m = metadata(&a);
+    assert_eq!(m["scene"], "room");
+    let config: serde_json::Value = serde_json::from_str(&m["config"]).unwrap();
+    assert_eq!(config["scene_kind"], "room");
+    assert_eq!(config["room"]["trajectory"]["speed"], 0.8);
+    assert_eq!(metadata(&street)["scene"], "street");
+}
+
+#[test]
+fn mixed_sets_alternate_by_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("set");
+    let mut config = tiny(10);
+    config.duration_s = 0.1;
+    config.scene_kind = SceneKind::Mixed;
+    let s = run_set(&config, &out, 3);
+    let kinds: Vec<_> = s.iter().map(|s| s.scene).collect();
+    assert_eq!(
+        kinds,
+        [SceneKind::Street, SceneKind::Room, SceneKind::Street]
+    );
+    for (i, kind) in ["street", "room", "street"].into_iter().enumerate() {
+        let m = metadata(&out.join(format!("seq_{i:04}.mcap")));
+        assert_eq!(m["scene"], kind);
+        let c: serde_json::Value = serde_json::from_str(&m["config"]).unwrap();
+        assert_eq!(
+            c["scene_kind"], kind,
+            "the file records its world, not `mixed`"
+        );
+    }
+    // Sequence 1 made alone, as a room or as a mixed sequence of seed 11, is the same file.
+    for kind in [SceneKind::Room, SceneKind::Mixed] {
+        let alone = dir.path().join(format!("alone_{}.mcap", kind.as_str()));
+        let mut eleven = config.clone();
+        eleven.seed = 11;
+        eleven.scene_kind = kind;
+        run(&eleven, &alone);
+        assert_eq!(
+            messages_fingerprint(&alone),
+            messages_fingerprint(&out.join("seq_0001.mcap"))
+        );
+    }
+}
+
+#[test]
+fn bad_room_options_are_refused_only_where_a_room_is_made() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = tiny(2);
+    config.room.ceiling_m = (1.5, 2.0);
+    // A street does not build the room.
+    run(&config, &dir.path().join("street.mcap"));
+    for kind in [SceneKind::Room, SceneKind::Mixed] {
+        config.scene_kind = kind;
+        let path = dir.path().join("room.mcap");
+        let r = simulate(&config, &path, false, &mut |_| {}, &AtomicBool::new(false));
+        match r {
+            Err(SimError::Config(m)) => assert!(m.contains("ceiling"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+        assert!(!path.exists());
+    }
 }

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::{Args, ValueEnum};
-use ereformer_core::sim::{self, RosProfile, SimConfig, SimProgress, SimSummary};
+use ereformer_core::sim::{self, RosProfile, SceneKind, SimConfig, SimProgress, SimSummary};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ProfileArg {
@@ -16,8 +16,18 @@ pub enum ProfileArg {
     Ros2,
 }
 
-/// Simulate an event camera moving through a procedural street: events, ground-truth depth
-/// and poses, one MCAP file per sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SceneArg {
+    /// Outdoors: buildings, boxes and spheres along a street, driven through at 3 m/s.
+    Street,
+    /// Indoors: furnished office rooms, walked through at 0.8 m/s.
+    Room,
+    /// A room for odd seeds, a street for even ones (a set alternates).
+    Mixed,
+}
+
+/// Simulate an event camera moving through a procedural street or office: events,
+/// ground-truth depth and poses, one MCAP file per sequence.
 #[derive(Debug, Args)]
 pub struct SimulateArgs {
     /// Output: an .mcap file, or with --sequences a folder of seq_NNNN.mcap files.
@@ -26,6 +36,9 @@ pub struct SimulateArgs {
     /// Make this many sequences into the folder OUTPUT (seeds SEED, SEED+1, ...).
     #[arg(long)]
     pub sequences: Option<usize>,
+    /// The world: a street, an office room, or by the seed's parity (odd: room).
+    #[arg(long, value_enum, default_value_t = SceneArg::Street)]
+    pub scene: SceneArg,
     /// Seed of the world, the path, the pixels and the noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -59,9 +72,9 @@ pub struct SimulateArgs {
     /// Firing rate of the hot pixels, Hz.
     #[arg(long, default_value_t = 100.0)]
     pub hot_pixel_hz: f64,
-    /// Mean forward speed of the camera, m/s.
-    #[arg(long, default_value_t = 3.0)]
-    pub speed: f64,
+    /// Mean forward speed of the camera, m/s [default: 3 in a street, 0.8 in a room].
+    #[arg(long)]
+    pub speed: Option<f64>,
     /// Scale of the camera's yaw, pitch and roll (0: translation only).
     #[arg(long, default_value_t = 1.0)]
     pub rotation: f64,
@@ -127,8 +140,18 @@ fn config(args: &SimulateArgs) -> SimConfig {
     c.sensor.noise_hz = args.noise_hz;
     c.sensor.hot_pixels = args.hot_pixels;
     c.sensor.hot_pixel_hz = args.hot_pixel_hz;
-    c.trajectory.speed = args.speed;
+    c.scene_kind = match args.scene {
+        SceneArg::Street => SceneKind::Street,
+        SceneArg::Room => SceneKind::Room,
+        SceneArg::Mixed => SceneKind::Mixed,
+    };
+    // Each world keeps its own pace unless one is asked for.
+    if let Some(speed) = args.speed {
+        c.trajectory.speed = speed;
+        c.room.trajectory.speed = speed;
+    }
     c.trajectory.rotation_scale = args.rotation;
+    c.room.trajectory.rotation_scale = args.rotation;
     c.timing.render_hz = args.render_hz;
     c.timing.max_pixel_shift = args.max_pixel_shift;
     c
@@ -205,8 +228,19 @@ fn report(summaries: &[SimSummary], output: &std::path::Path, wall_s: f64) {
     let events = sum(|s| s.events);
     let sim_s: f64 = summaries.iter().map(|s| s.duration_s).sum();
     let (w, h) = summaries.first().map_or((0, 0), |s| (s.width, s.height));
+    let kinds = [SceneKind::Street, SceneKind::Room]
+        .into_iter()
+        .filter_map(
+            |kind| match summaries.iter().filter(|s| s.scene == kind).count() {
+                0 => None,
+                n if n == summaries.len() => Some(kind.as_str().to_owned()),
+                n => Some(format!("{n} {}", kind.as_str())),
+            },
+        )
+        .collect::<Vec<_>>()
+        .join(", ");
     eprintln!(
-        "{}{} sequence{} → {} | {w}x{h}, {:.1} s simulated | {} events ({} on, {} off, {:.0} ev/s of sensor time), {} depth maps, {} frames rendered | {:.1} s: {:.2}x realtime, {:.0} kev/s",
+        "{}{} sequence{} ({kinds}) → {} | {w}x{h}, {:.1} s simulated | {} events ({} on, {} off, {:.0} ev/s of sensor time), {} depth maps, {} frames rendered | {:.1} s: {:.2}x realtime, {:.0} kev/s",
         if summaries.iter().any(|s| s.interrupted) { "interrupted: " } else { "" },
         summaries.len(),
         if summaries.len() == 1 { "" } else { "s" },

@@ -76,6 +76,7 @@ pub mod camera;
 pub mod geometry;
 pub mod recording;
 pub mod render;
+pub mod room;
 pub mod scene;
 pub mod sensor;
 mod sequence;
@@ -86,11 +87,12 @@ use std::path::PathBuf;
 
 pub use camera::{CameraConfig, Intrinsics, Pose};
 pub use recording::{RecordingConfig, RosProfile};
+pub use room::RoomConfig;
 pub use scene::SceneConfig;
 pub use sensor::SensorConfig;
 pub use sequence::{
-    sequence_file_name, simulate, simulate_sequences, FrameTiming, SimConfig, SimProgress,
-    SimSummary,
+    sequence_file_name, simulate, simulate_sequences, FrameTiming, SceneKind, SimConfig,
+    SimProgress, SimSummary,
 };
 pub use trajectory::TrajectoryConfig;
 

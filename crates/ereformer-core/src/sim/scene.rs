@@ -52,20 +52,13 @@ impl Default for SceneConfig {
 
 impl SceneConfig {
     pub fn validate(&self) -> Result<(), SimError> {
-        let ranges = [
+        check_ranges(&[
             ("street half width", self.street_half_width_m),
             ("building length", self.building_length_m),
             ("building depth", self.building_depth_m),
             ("building height", self.building_height_m),
             ("clutter size", self.clutter_size_m),
-        ];
-        for (name, (lo, hi)) in ranges {
-            if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi) {
-                return Err(SimError::Config(format!(
-                    "{name} range ({lo}, {hi}) must be positive and ordered"
-                )));
-            }
-        }
+        ])?;
         let ok = (0.0..1.0).contains(&self.gap_probability)
             && (0.0..=100.0).contains(&self.clutter_per_10m)
             && self.clearance_m >= 0.0
@@ -80,6 +73,18 @@ impl SceneConfig {
         }
         Ok(())
     }
+}
+
+/// Each `(name, (min, max))` must be a positive, ordered range.
+pub(super) fn check_ranges(ranges: &[(&str, (f64, f64))]) -> Result<(), SimError> {
+    for &(name, (lo, hi)) in ranges {
+        if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi) {
+            return Err(SimError::Config(format!(
+                "{name} range ({lo}, {hi}) must be positive and ordered"
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// A solid.
@@ -386,7 +391,7 @@ impl Scene {
 }
 
 /// A uniform draw from `[lo, hi)`, or `lo` for an empty range.
-fn pick<R: Rng + ?Sized>(rng: &mut R, (lo, hi): (f64, f64)) -> f64 {
+pub(super) fn pick<R: Rng + ?Sized>(rng: &mut R, (lo, hi): (f64, f64)) -> f64 {
     if lo < hi {
         rng.random_range(lo..hi)
     } else {
@@ -410,11 +415,16 @@ impl MinMax for (f64, f64) {
     }
 }
 
+/// The distance [`clear_of_path`] keeps from the path's samples for a `clearance`: half the
+/// sample spacing could slip between two samples, and 0.5 m covers 10 m/s at 20 Hz.
+pub(super) fn path_margin(clearance: f64) -> f64 {
+    clearance + 0.5
+}
+
 /// Whether `shape` keeps `clearance` from every sample of the path (samples sorted by x).
-fn clear_of_path(shape: &Shape, path: &[Vec3], clearance: f64) -> bool {
+pub(super) fn clear_of_path(shape: &Shape, path: &[Vec3], clearance: f64) -> bool {
     let (min, max) = shape.bounds();
-    // Half the sample spacing could slip between two samples: 0.5 m covers 10 m/s at 20 Hz.
-    let margin = clearance + 0.5;
+    let margin = path_margin(clearance);
     let lo = path.partition_point(|p| p.x < min.x - margin);
     let hi = path.partition_point(|p| p.x <= max.x + margin);
     path[lo..hi.max(lo)]

@@ -1,5 +1,5 @@
-//! One simulated sequence end to end: seed → trajectory and street → frames → events, depth
-//! and poses → MCAP; and numbered sets of sequences.
+//! One simulated sequence end to end: seed → trajectory and world (a street or a room) →
+//! frames → events, depth and poses → MCAP; and numbered sets of sequences.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use super::camera::CameraConfig;
 use super::recording::{RecordingConfig, SequenceWriter};
 use super::render::{Frame, Renderer};
+use super::room::RoomConfig;
 use super::scene::{Scene, SceneConfig};
 use super::sensor::{EventSensor, SensorConfig};
 use super::trajectory::{Trajectory, TrajectoryConfig};
@@ -43,6 +44,40 @@ impl Default for FrameTiming {
     }
 }
 
+/// The kind of world a sequence is made in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneKind {
+    /// Outdoors: [`SimConfig::scene`], with the motion of [`SimConfig::trajectory`].
+    #[default]
+    Street,
+    /// Indoors: [`SimConfig::room`], with its own motion ([`RoomConfig::trajectory`]).
+    Room,
+    /// A room when the sequence's seed is odd, a street when it is even: a set (seeds SEED,
+    /// SEED + 1, ...) alternates, and each sequence made again alone with its seed is the
+    /// same kind.
+    Mixed,
+}
+
+impl SceneKind {
+    /// The world of the sequence with `seed` (never `Mixed`).
+    pub fn for_seed(self, seed: u64) -> SceneKind {
+        match self {
+            SceneKind::Mixed if seed % 2 == 1 => SceneKind::Room,
+            SceneKind::Mixed => SceneKind::Street,
+            kind => kind,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SceneKind::Street => "street",
+            SceneKind::Room => "room",
+            SceneKind::Mixed => "mixed",
+        }
+    }
+}
+
 /// Everything one sequence depends on: the same config gives the same bytes.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct SimConfig {
@@ -50,8 +85,14 @@ pub struct SimConfig {
     /// Simulated seconds.
     pub duration_s: f64,
     pub camera: CameraConfig,
+    /// The street's motion.
     pub trajectory: TrajectoryConfig,
+    /// The street.
     pub scene: SceneConfig,
+    /// Which world: a street, a room, or by the seed's parity.
+    pub scene_kind: SceneKind,
+    /// The room, with its motion.
+    pub room: RoomConfig,
     pub sensor: SensorConfig,
     pub timing: FrameTiming,
     pub recording: RecordingConfig,
@@ -65,6 +106,8 @@ impl Default for SimConfig {
             camera: CameraConfig::default(),
             trajectory: TrajectoryConfig::default(),
             scene: SceneConfig::default(),
+            scene_kind: SceneKind::Street,
+            room: RoomConfig::default(),
             sensor: SensorConfig::default(),
             timing: FrameTiming::default(),
             recording: RecordingConfig::default(),
@@ -99,8 +142,14 @@ impl SimConfig {
             ));
         }
         self.camera.intrinsics()?;
-        self.trajectory.validate()?;
-        self.scene.validate()?;
+        // Only the worlds this config can make: a street's options need not suit a room.
+        if self.scene_kind != SceneKind::Room {
+            self.trajectory.validate()?;
+            self.scene.validate()?;
+        }
+        if self.scene_kind != SceneKind::Street {
+            self.room.validate()?;
+        }
         self.sensor
             .validate(self.camera.width as usize * self.camera.height as usize)?;
         self.recording.validate()
@@ -126,6 +175,8 @@ pub struct SimProgress {
 pub struct SimSummary {
     pub path: PathBuf,
     pub seed: u64,
+    /// The world of this sequence (a street or a room, never mixed).
+    pub scene: SceneKind,
     pub width: u32,
     pub height: u32,
     /// Simulated seconds written (less than asked for if interrupted).
@@ -198,13 +249,29 @@ fn simulate_one(
 ) -> Result<SimSummary, SimError> {
     config.validate()?;
     let started = Instant::now();
+    let kind = config.scene_kind.for_seed(config.seed);
+    // What the file records is the world it holds, not `mixed`.
+    let config = &SimConfig {
+        scene_kind: kind,
+        ..config.clone()
+    };
     let k = config.camera.intrinsics()?;
-    // One stream, drawn in a fixed order: the path, the street, then the pixels. The world
+    // One stream, drawn in a fixed order: the path, the world, then the pixels. The world
     // therefore does not depend on the resolution or the sensor options, only on the seed
     // and the motion and scene options.
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    let trajectory = Trajectory::random(&config.trajectory, &mut rng)?;
-    let scene = Scene::random(&config.scene, &trajectory, config.duration_s, &mut rng)?;
+    let (trajectory, scene) = match kind {
+        SceneKind::Room => {
+            let trajectory = Trajectory::random(&config.room.trajectory, &mut rng)?;
+            let room = Scene::random_room(&config.room, &trajectory, config.duration_s, &mut rng)?;
+            (trajectory, room)
+        }
+        SceneKind::Street | SceneKind::Mixed => {
+            let trajectory = Trajectory::random(&config.trajectory, &mut rng)?;
+            let street = Scene::random(&config.scene, &trajectory, config.duration_s, &mut rng)?;
+            (trajectory, street)
+        }
+    };
     let mut sensor = EventSensor::new(&config.sensor, k.width, k.height, &mut rng)?;
     let metadata = metadata(config)?;
     let mut writer = SequenceWriter::create(
@@ -268,6 +335,7 @@ fn simulate_one(
     Ok(SimSummary {
         path,
         seed: config.seed,
+        scene: kind,
         width: k.width,
         height: k.height,
         duration_s: sim_s,
@@ -337,6 +405,10 @@ fn metadata(config: &SimConfig) -> Result<BTreeMap<String, String>, SimError> {
         .map_err(|e| SimError::Config(format!("config does not serialise: {e}")))?;
     Ok([
         ("seed", config.seed.to_string()),
+        (
+            "scene",
+            config.scene_kind.for_seed(config.seed).as_str().to_owned(),
+        ),
         ("width", k.width.to_string()),
         ("height", k.height.to_string()),
         ("fx", k.fx.to_string()),
@@ -352,4 +424,35 @@ fn metadata(config: &SimConfig) -> Result<BTreeMap<String, String>, SimError> {
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v))
     .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mixed_is_a_room_for_odd_seeds() {
+        let kinds: Vec<_> = (7..11).map(|s| SceneKind::Mixed.for_seed(s)).collect();
+        use SceneKind::{Room, Street};
+        assert_eq!(kinds, [Room, Street, Room, Street]);
+        for seed in [0, 1, u64::MAX] {
+            assert_eq!(SceneKind::Street.for_seed(seed), Street);
+            assert_eq!(SceneKind::Room.for_seed(seed), Room);
+        }
+    }
+
+    #[test]
+    fn each_world_validates_only_its_own_options() {
+        let mut c = SimConfig::default();
+        c.room.width_m = (1.0, 2.0);
+        assert!(c.validate().is_ok(), "a street ignores the room");
+        c.scene_kind = SceneKind::Mixed;
+        assert!(matches!(c.validate(), Err(SimError::Config(m)) if m.contains("room width")));
+        c.room = RoomConfig::default();
+        c.scene.clearance_m = -1.0;
+        c.scene_kind = SceneKind::Room;
+        assert!(c.validate().is_ok(), "a room ignores the street");
+        c.scene_kind = SceneKind::Street;
+        assert!(c.validate().is_err());
+    }
 }
