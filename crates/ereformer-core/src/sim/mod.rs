@@ -1,5 +1,5 @@
-//! Labelled event data from procedural scenes: an event camera moving through a street,
-//! written as MCAP files laid out like MVSEC's recordings (`ereformer simulate`).
+//! Labelled event data from procedural scenes: an event camera moving through a street or
+//! office rooms, written as MCAP files laid out like MVSEC's recordings (`ereformer simulate`).
 //!
 //! No trained EReFormer weights are public and MVSEC/DENSE cannot be fetched everywhere, so
 //! the trainer needs data it can make itself: events with dense, exact depth at the bin
@@ -26,6 +26,12 @@
 //! pitch and roll, each a sum of three random sinusoids of 0.05–0.4 Hz (smooth, bounded, and
 //! the rates of a vehicle or a hand-held camera). Objects are placed clear of the path, so
 //! the nearest geometry is the ground 2–3 m below and depths run from ~2 m to beyond 80 m.
+//!
+//! Or ([`room`], [`SceneKind::Room`]) a suite of office rooms closed on every side (no sky: a
+//! depth at every pixel), with tables, bookcases, boxes and boards on the walls, lit from
+//! above; the camera walks (0.8 m/s, 0.9–1.6 m high, a quarter of the street's sway) and
+//! depths run from ~0.8 m to ~8 m. [`SceneKind::Mixed`] makes a room of odd seeds and a street
+//! of even ones.
 //!
 //! The camera is an ideal pinhole in REP 103's optical frame (x right, y down, z forward),
 //! one ray per pixel centre, default 346x260 with MVSEC's DAVIS346 field of view (fx ≈ 226);
@@ -69,8 +75,8 @@
 //! `/davis/left/depth_image_raw` at 20 Hz (the paper's 50 ms bins; the first at time 0),
 //! `geometry_msgs/PoseStamped` on `/davis/left/pose` at the depth stamps. ROS 1 encoding by
 //! default (like MVSEC's bags converted to MCAP), CDR with the ROS 2 profile. Simulated time
-//! 0 is 2020-09-13T12:26:40Z. A Metadata record `ereformer_sim` holds the intrinsics and the
-//! whole config as JSON.
+//! 0 is 2020-09-13T12:26:40Z. A Metadata record `ereformer_sim` holds the intrinsics, the
+//! world (`scene`: `street` or `room`) and the whole config as JSON.
 
 pub mod camera;
 pub mod geometry;

@@ -1,4 +1,4 @@
-//! The camera's path: a smooth random 6-DoF trajectory down a street-like world.
+//! The camera's path: a smooth random 6-DoF trajectory along +x, down a street or through a room.
 //!
 //! The world frame is REP 103's (x forward along the street, y left, z up, ground at z = 0).
 //! Every degree of freedom is a sum of three sinusoids of random frequency and phase (a
