@@ -7,7 +7,7 @@ use ereformer_core::model::cpu::attention::window_attention;
 use ereformer_core::model::cpu::gemm::{gemm, packed_gemm, PackedB};
 use ereformer_core::model::cpu::view::{Accumulate, Mat};
 use ereformer_core::model::cpu::{CpuNetwork, Workspace};
-use ereformer_core::model::plan::{decoder_scale, BlockId, GrvitNames, HeadNames, Op, Value};
+use ereformer_core::model::plan::{decoder_scale, BlockId, Op, Value};
 use ereformer_core::model::{Ereformer, Preset, RecurrentState};
 
 fn data(n: usize) -> Vec<f32> {
@@ -151,26 +151,20 @@ fn parts(c: &mut Criterion) {
     let mut state = RecurrentState::<Vec<f32>>::zeros(net.state_shapes(1, h, w));
     let mut ws = Workspace::default();
     let tokens = |scale: usize| res.grids[scale].tokens() * widths[scale];
-    let grvit = |unit: usize| Op::Grvit {
-        unit,
-        names: GrvitNames {
-            attention: String::new(),
-            output: String::new(),
-            state: String::new(),
-        },
+    // Each part is one op of the network's own plan.
+    let op = |wanted: &dyn Fn(&Op) -> bool| {
+        net.plan()
+            .ops
+            .iter()
+            .find(|op| wanted(op))
+            .cloned()
+            .expect("the plan has this op")
     };
-    let head = Op::Head {
-        names: HeadNames {
-            norm: String::new(),
-            unflatten: String::new(),
-            conv2d0: String::new(),
-            resized: String::new(),
-            depth: String::new(),
-        },
-    };
-    let block = |index: usize| Op::Swin {
-        block: BlockId::Encoder { stage: 0, index },
-        scale: 0,
+    let grvit = |i: usize| op(&|o| matches!(o, Op::Grvit { unit, .. } if *unit == i));
+    let head = op(&|o| matches!(o, Op::Head { .. }));
+    let block = |j: usize| {
+        let id = BlockId::Encoder { stage: 0, index: j };
+        op(&|o| matches!(o, Op::Swin { block, .. } if *block == id))
     };
     let mut parts: Vec<(String, Op, Value, usize)> = vec![
         ("block0".into(), block(0), Value::Running, 0),

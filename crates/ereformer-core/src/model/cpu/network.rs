@@ -161,6 +161,11 @@ impl CpuNetwork {
         }
     }
 
+    /// The step this network executes.
+    pub fn plan(&self) -> &Plan {
+        &self.plan
+    }
+
     pub fn widths(&self) -> [usize; 4] {
         self.p.widths
     }
