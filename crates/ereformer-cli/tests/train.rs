@@ -228,3 +228,70 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
 }
+
+#[test]
+fn whole_frames_train_recordings_of_two_sizes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut inputs = Vec::new();
+    for (name, height, width) in [("small.mcap", 32, 48), ("large.mcap", 40, 64)] {
+        let path = dir.path().join(name);
+        TrainingMcap {
+            frames: 3,
+            height,
+            width,
+            t0_ns: 1_600_000_000_000_000_000,
+            period_ns: 50_000_000,
+        }
+        .write(&path);
+        inputs.push(path);
+    }
+    let train = |out: &str, extra: &[&str]| {
+        ereformer()
+            .arg("train")
+            .args(&inputs)
+            .arg("--val")
+            .args(&inputs)
+            .args(["--out", dir.path().join(out).to_str().unwrap()])
+            .args(["--embed-dim", "8", "--num-heads", "1,2,2,4"])
+            .args(["--sequence-length", "2", "--crop-size", "whole", "--quiet"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    // One sequence of each size: no batch of two sequences of one size.
+    let two = train("two", &["--batch-size", "2", "--steps", "1"]);
+    assert!(!two.status.success());
+    let msg = String::from_utf8_lossy(&two.stderr);
+    assert!(msg.contains("of one size"), "{msg}");
+    // Whole frames are cropped back to their size: scales below 1 cannot be.
+    let shrink = train("shrink", &["--batch-size", "1", "--scales", "0.9,1"]);
+    assert!(!shrink.status.success());
+    assert!(String::from_utf8_lossy(&shrink.stderr).contains("scales must be ≥ 1"));
+
+    let ok = train(
+        "run",
+        &[
+            "--batch-size",
+            "1",
+            "--steps",
+            "2",
+            "--scales",
+            "1,1.2",
+            "--val-every",
+            "2",
+        ],
+    );
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let log = std::fs::read_to_string(dir.path().join("run/log.jsonl")).unwrap();
+    let validation: serde_json::Value = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|l| l["event"] == "validation")
+        .expect("a validation line");
+    // Both recordings whole: 2 items each.
+    assert_eq!(validation["metrics"]["frames"], 4, "{validation}");
+}

@@ -28,7 +28,7 @@ fn small_mcap(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
 fn data_config(l: usize) -> DatasetConfig {
     DatasetConfig {
         sequence_length: l,
-        crop: (32, 48),
+        crop: Some((32, 48)),
         scales: vec![1.0],
         flip: false,
         ..DatasetConfig::default()
@@ -217,6 +217,107 @@ fn resuming_continues_exactly() {
         .unwrap_err()
         .to_string()
         .contains("total steps"));
+}
+
+#[test]
+fn whole_frames_of_two_sensor_sizes_train_and_validate_at_their_own_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let small = small_mcap(dir.path(), 5);
+    let large = dir.path().join("large.mcap");
+    TrainingMcap {
+        frames: 5,
+        height: 40,
+        width: 56,
+        t0_ns: 1_600_000_000_000_000_000,
+        period_ns: 50_000_000,
+    }
+    .write(&large);
+    let data_config = DatasetConfig {
+        crop: None,
+        scales: vec![1.0, 1.2],
+        ..data_config(2)
+    };
+    let data = TrainingSet::load(&[small.clone(), large.clone()], &data_config).unwrap();
+    // Two sequences of 2 at each size, batches of 2: one batch per size and epoch.
+    assert_eq!(data.batches_per_epoch(2), 2);
+    let device = Device::flex().autodiff();
+    let config = Preset::Tiny.config();
+    let (_, checkpoint) = Ereformer::initialize(&config, 3, &Device::flex()).unwrap();
+    let model = Ereformer::load(&checkpoint, &config, &device).unwrap();
+    let train = TrainConfig {
+        data: data_config.clone(),
+        batch_size: 2,
+        budget: Budget::Epochs(2),
+        lr: 1e-3,
+        threads: 2,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(model, config, train, data).unwrap();
+    assert_eq!(trainer.total_steps(), 4);
+    while !trainer.is_done() {
+        let stats = trainer.step().unwrap();
+        assert!(stats.loss.is_finite() && stats.grad_norm > 0.0, "{stats:?}");
+    }
+    // Validation runs each recording whole: 4 frames of 32x48 and 4 of 40x56.
+    let val: Vec<Recording> = [&small, &large]
+        .iter()
+        .map(|p| Recording::load(p, &data_config).unwrap())
+        .collect();
+    let v = trainer.validate(&val).unwrap();
+    assert_eq!(v.metrics.frames, 8);
+    assert!(v.loss.is_finite());
+    // A checkpoint of whole-frame training does not resume a cropped run.
+    let ckpt = dir.path().join("step-000004.safetensors");
+    trainer.save(&ckpt, false).unwrap();
+    let mut cropped = tiny_trainer_with(&small, 4, 1e-3, 2, 2, 2);
+    let err = cropped.restore(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("whole frames"), "{err}");
+}
+
+#[test]
+fn frozen_parameters_stay_and_the_rest_train() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = small_mcap(dir.path(), 4);
+    let device = Device::flex().autodiff();
+    let config = Preset::Tiny.config();
+    let (_, checkpoint) = Ereformer::initialize(&config, 3, &Device::flex()).unwrap();
+    let train = |frozen: Vec<String>| {
+        let model = Ereformer::load(&checkpoint, &config, &device).unwrap();
+        let data = TrainingSet::load(std::slice::from_ref(&path), &data_config(3)).unwrap();
+        let train = TrainConfig {
+            data: data_config(3),
+            batch_size: 1,
+            budget: Budget::Steps(2),
+            lr: 1e-3,
+            threads: 1,
+            frozen,
+            ..TrainConfig::default()
+        };
+        Trainer::new(model, config.clone(), train, data)
+    };
+    let err = train(vec!["nothing.".into()]).err().unwrap().to_string();
+    assert!(err.contains("`nothing.…`"), "{err}");
+    let mut trainer = train(vec!["head.".into(), "conv2d0.".into()]).unwrap();
+    let before = weights_of(&trainer);
+    trainer.step().unwrap();
+    trainer.step().unwrap();
+    let after = weights_of(&trainer);
+    let frozen = |k: &str| k.starts_with("head.") || k.starts_with("conv2d0.");
+    assert_eq!(before.keys().filter(|k| frozen(k)).count(), 6);
+    for (key, b) in &before {
+        let moved = common::max_abs_diff(b, &after[key]) > 0.0;
+        if frozen(key) {
+            assert!(!moved, "{key} changed");
+        } else if key.starts_with("norm.") || key.contains("pos_embed") {
+            assert!(moved, "{key} did not train");
+        }
+    }
+    // The setting is part of the run: a resume without it is refused.
+    let ckpt = dir.path().join("step-000002.safetensors");
+    trainer.save(&ckpt, false).unwrap();
+    let mut other = train(Vec::new()).unwrap();
+    let err = other.restore(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("frozen parameters"), "{err}");
 }
 
 #[test]

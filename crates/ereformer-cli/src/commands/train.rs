@@ -26,7 +26,8 @@ pub struct TrainArgs {
     /// NAME_data.hdf5 with NAME_gt.hdf5 beside it.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
-    /// Validation recordings, run whole with the state carried, on the centre crop.
+    /// Validation recordings, run whole with the state carried, on the centre crop (whole frames
+    /// with `--crop-size whole`).
     #[arg(long, num_args = 1..)]
     pub val: Vec<PathBuf>,
     /// Folder for checkpoints (`step-NNNNNN.safetensors` with sidecars) and `log.jsonl`.
@@ -60,12 +61,15 @@ pub struct TrainArgs {
     /// Bins per sequence (L), back-propagated through together.
     #[arg(long, default_value_t = 16)]
     pub sequence_length: usize,
-    /// Training crop, HxW.
-    #[arg(long, default_value = "224x224", value_parser = parse_size)]
-    pub crop_size: (usize, usize),
-    /// Rescale ratios drawn per sequence.
-    #[arg(long, value_delimiter = ',', default_value = "0.9,1,1.1")]
-    pub scales: Vec<f64>,
+    /// Training crop, HxW; `whole`: every sequence at its recording's own size, whole frames
+    /// (rescaled by --scales ≥ 1 and cropped back), so that recordings of several sensor sizes
+    /// train together, each batch of one size.
+    #[arg(long, default_value = "224x224", value_parser = parse_crop)]
+    pub crop_size: TrainCrop,
+    /// Rescale ratios drawn per sequence [default: 0.9,1,1.1; with `--crop-size whole`,
+    /// 1,1.1,1.2].
+    #[arg(long, value_delimiter = ',')]
+    pub scales: Option<Vec<f64>>,
     /// No horizontal flips.
     #[arg(long)]
     pub no_flip: bool,
@@ -74,6 +78,11 @@ pub struct TrainArgs {
     pub lr: f64,
     #[arg(long, default_value_t = 0.1)]
     pub weight_decay: f64,
+    /// Leave these parameters as they are: checkpoint-key prefixes, comma-separated (e.g.
+    /// `head.` for the prediction head's two full-resolution convolutions, when fine-tuning at a
+    /// larger size: their weight gradient is a quarter of a 346x260 step).
+    #[arg(long, value_delimiter = ',', value_name = "PREFIX")]
+    pub freeze: Vec<String>,
     /// Global gradient-norm limit; 0 for none.
     #[arg(long, default_value_t = 0.1)]
     pub grad_clip: f64,
@@ -108,22 +117,31 @@ pub struct TrainArgs {
     pub quiet: bool,
 }
 
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("`{s}` is not HxW (e.g. 224x224)"))?;
-    let h = h
-        .trim()
-        .parse::<usize>()
-        .map_err(|e| format!("height `{h}`: {e}"))?;
-    let w = w
-        .trim()
-        .parse::<usize>()
-        .map_err(|e| format!("width `{w}`: {e}"))?;
-    if h == 0 || w == 0 {
-        return Err(format!("`{s}`: both sides must be ≥ 1"));
+/// Keeps freed memory in glibc's heap for reuse. A training step allocates and frees
+/// activations and gradients of tens of MB many times over; by default glibc gives them to the
+/// kernel and back each time (mmap above a moving threshold, trimming the heap top), and the page
+/// faults, zeroing and TLB shootdowns between the two training threads cost about a fifth of a
+/// 346x260 step (docs/decisions/0015-training-at-the-sensors-size.md).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; it is called before the training threads
+    // start, and an unsupported value is reported by a 0 return, which leaves the defaults.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
     }
-    Ok((h, w))
+}
+
+/// `--crop-size`: `HxW`, or `None` for `whole` (each recording at its own size).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TrainCrop(pub Option<(usize, usize)>);
+
+fn parse_crop(s: &str) -> Result<TrainCrop, String> {
+    if s.trim().eq_ignore_ascii_case("whole") {
+        return Ok(TrainCrop(None));
+    }
+    super::infer::parse_size(s).map(|size| TrainCrop(Some(size)))
 }
 
 /// The starting weights as a checkpoint, and the configuration they are built with.
@@ -168,6 +186,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
             args.out.display()
         );
     }
+    keep_freed_memory();
     let device = args.device.device()?.autodiff();
     let (checkpoint, model_config) = starting_point(&args)?;
     let model = Ereformer::load(&checkpoint, &model_config, &device)?;
@@ -176,8 +195,14 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
         depth_topic: args.depth_topic.clone(),
         representation: args.representation,
         sequence_length: args.sequence_length,
-        crop: args.crop_size,
-        scales: args.scales.clone(),
+        crop: args.crop_size.0,
+        scales: args
+            .scales
+            .clone()
+            .unwrap_or_else(|| match args.crop_size.0 {
+                Some(_) => vec![0.9, 1.0, 1.1],
+                None => vec![1.0, 1.1, 1.2],
+            }),
         flip: !args.no_flip,
         ..DatasetConfig::default()
     };
@@ -200,10 +225,20 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
         grad_clip: (args.grad_clip > 0.0).then_some(args.grad_clip),
         seed: args.seed,
         threads: args.threads.unwrap_or(0),
+        frozen: args.freeze.clone(),
         ..TrainConfig::default()
     };
     let items: usize = data.recordings.iter().map(|r| r.items.len()).sum();
     let sequences = data.sequences.len();
+    let mut sizes: Vec<(usize, usize)> =
+        data.sequences.iter().map(|&q| data.train_size(q)).collect();
+    sizes.sort_unstable();
+    sizes.dedup();
+    let sizes = sizes
+        .iter()
+        .map(|(h, w)| format!("{h}x{w}"))
+        .collect::<Vec<_>>()
+        .join(", ");
     let mut trainer = Trainer::new(model, model_config, config, data)?;
     if let Some(resume) = &args.resume {
         trainer
@@ -212,7 +247,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
     }
     if !args.quiet {
         eprintln!(
-            "training on {} recording(s): {items} items, {sequences} sequences of {}, {} steps ({} per epoch) on {}; from step {}",
+            "training on {} recording(s): {items} items, {sequences} sequences of {} at {sizes}, {} steps ({} per epoch) on {}; from step {}",
             args.inputs.len(),
             args.sequence_length,
             trainer.total_steps(),

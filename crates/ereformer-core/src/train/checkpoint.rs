@@ -28,8 +28,12 @@ pub struct TrainState {
     pub seed: u64,
     pub batch_size: usize,
     pub sequence_length: usize,
-    pub crop: (usize, usize),
+    /// The training crop, `None` for whole frames.
+    pub crop: Option<(usize, usize)>,
     pub lr: f64,
+    /// Key prefixes of the parameters the run leaves as they are.
+    #[serde(default)]
+    pub frozen: Vec<String>,
 }
 
 /// The sidecar paths of a weights file: `x.safetensors` → `x.optim.bpk`, `x.train.json`.
@@ -38,6 +42,13 @@ pub fn sidecars(weights: &Path) -> (PathBuf, PathBuf) {
         weights.with_extension("optim.bpk"),
         weights.with_extension("train.json"),
     )
+}
+
+fn describe_crop(crop: Option<(usize, usize)>) -> String {
+    match crop {
+        Some((h, w)) => format!("the crop {h}x{w}"),
+        None => "whole frames".into(),
+    }
 }
 
 fn err(path: &Path, reason: impl std::fmt::Display) -> TrainError {
@@ -59,6 +70,7 @@ impl Trainer {
             sequence_length: self.config.data.sequence_length,
             crop: self.config.data.crop,
             lr: self.config.lr,
+            frozen: self.config.frozen.clone(),
         }
     }
 
@@ -132,13 +144,20 @@ impl Trainer {
         }
         if state.crop != mine.crop {
             return Err(mismatch(
-                "crop",
-                format!("{:?}", state.crop),
-                format!("{:?}", mine.crop),
+                "training size",
+                describe_crop(state.crop),
+                describe_crop(mine.crop),
             ));
         }
         if state.lr != mine.lr {
             return Err(mismatch("lr", state.lr.to_string(), mine.lr.to_string()));
+        }
+        if state.frozen != mine.frozen {
+            return Err(mismatch(
+                "frozen parameters",
+                format!("{:?}", state.frozen),
+                format!("{:?}", mine.frozen),
+            ));
         }
         let bytes = std::fs::read(&optim_path).map_err(|e| err(&optim_path, e))?;
         let optim = std::mem::replace(&mut self.optim, burn::optim::AdamWConfig::new().init());

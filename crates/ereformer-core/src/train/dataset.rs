@@ -30,8 +30,10 @@ pub struct DatasetConfig {
     pub representation: Representation,
     /// L, the steps of one sequence (16).
     pub sequence_length: usize,
-    /// Training crop `(height, width)`.
-    pub crop: (usize, usize),
+    /// Training crop `(height, width)`; `None`: whole frames, every sequence at its own
+    /// recording's size (rescaled by at least 1 and cropped back to that size), so that one set
+    /// can mix sensor sizes.
+    pub crop: Option<(usize, usize)>,
     /// Scale ratios drawn per sequence ({0.9, 1, 1.1}).
     pub scales: Vec<f64>,
     /// Horizontal flip with probability ½.
@@ -46,7 +48,7 @@ impl Default for DatasetConfig {
             depth_topic: None,
             representation: Representation::Frame,
             sequence_length: 16,
-            crop: (224, 224),
+            crop: Some((224, 224)),
             scales: vec![0.9, 1.0, 1.1],
             flip: true,
             normalization: DepthNormalization::default(),
@@ -220,7 +222,6 @@ impl TrainingSet {
         config: &DatasetConfig,
     ) -> Result<Self, TrainError> {
         let l = config.sequence_length;
-        let (ch, cw) = config.crop;
         let min_scale = config.scales.iter().copied().fold(f64::INFINITY, f64::min);
         if config.scales.is_empty() || !(min_scale > 0.0) {
             return Err(TrainError::Config(format!(
@@ -230,7 +231,14 @@ impl TrainingSet {
         }
         let mut sequences = Vec::new();
         for (r, rec) in recordings.iter().enumerate() {
+            let (ch, cw) = config.crop.unwrap_or(rec.size);
             let (h, w) = scaled(rec.size, min_scale);
+            if config.crop.is_none() && min_scale < 1.0 {
+                return Err(TrainError::Config(format!(
+                    "whole-frame training rescales and crops back to the sensor's size: scales must be ≥ 1, got {:?}",
+                    config.scales
+                )));
+            }
             if h < ch || w < cw {
                 return Err(TrainError::Data {
                     path: rec.path.clone(),
@@ -252,7 +260,53 @@ impl TrainingSet {
         })
     }
 
-    /// Draws the transformation of one sequence.
+    /// The `(height, width)` a sequence is trained at: the crop, or its recording's size.
+    pub fn train_size(&self, seq: SequenceRef) -> (usize, usize) {
+        self.config
+            .crop
+            .unwrap_or(self.recordings[seq.recording].size)
+    }
+
+    /// The batches of epoch `epoch`, as indices into [`TrainingSet::sequences`]: the seeded
+    /// shuffle walked in order, each sequence joining the open batch of its training size and a
+    /// batch closing once it holds `batch_size`; a size's last incomplete batch is left out.
+    /// With one size this is the shuffle cut into consecutive batches.
+    pub fn epoch_batches(&self, batch_size: usize, seed: u64, epoch: u64) -> Vec<Vec<usize>> {
+        let mut open: Vec<((usize, usize), Vec<usize>)> = Vec::new();
+        let mut batches = Vec::new();
+        for i in epoch_order(self.sequences.len(), seed, epoch) {
+            let size = self.train_size(self.sequences[i]);
+            let slot = match open.iter().position(|(s, _)| *s == size) {
+                Some(k) => k,
+                None => {
+                    open.push((size, Vec::with_capacity(batch_size)));
+                    open.len() - 1
+                }
+            };
+            open[slot].1.push(i);
+            if open[slot].1.len() == batch_size {
+                batches.push(std::mem::take(&mut open[slot].1));
+            }
+        }
+        batches
+    }
+
+    /// Batches in every epoch (the same in each: the shuffle changes which, not how many).
+    pub fn batches_per_epoch(&self, batch_size: usize) -> usize {
+        if batch_size == 0 {
+            return 0;
+        }
+        let mut counts: Vec<((usize, usize), usize)> = Vec::new();
+        for &seq in &self.sequences {
+            let size = self.train_size(seq);
+            match counts.iter_mut().find(|(s, _)| *s == size) {
+                Some((_, n)) => *n += 1,
+                None => counts.push((size, 1)),
+            }
+        }
+        counts.iter().map(|(_, n)| n / batch_size).sum()
+    }
+
     /// The mean normalised log depth of every valid ground-truth pixel (the best constant
     /// prediction in log depth; `None` without a valid pixel).
     pub fn mean_normalized_depth(&self) -> Option<f32> {
@@ -268,17 +322,28 @@ impl TrainingSet {
         let scale = c.scales[rng.random_range(0..c.scales.len())];
         let flip = c.flip && rng.random_bool(0.5);
         let (h, w) = scaled(self.recordings[seq.recording].size, scale);
+        let (ch, cw) = self.train_size(seq);
         Augmentation {
             scale,
             flip,
-            row0: rng.random_range(0..=h - c.crop.0),
-            col0: rng.random_range(0..=w - c.crop.1),
+            row0: rng.random_range(0..=h - ch),
+            col0: rng.random_range(0..=w - cw),
         }
     }
 
-    /// Assembles a batch from sequences and their transformations.
-    pub fn batch(&self, picks: &[(SequenceRef, Augmentation)]) -> Batch {
-        let (ch, cw) = self.config.crop;
+    /// Assembles a batch from sequences and their transformations; they must share one
+    /// training size (as [`TrainingSet::epoch_batches`] groups them).
+    pub fn batch(&self, picks: &[(SequenceRef, Augmentation)]) -> Result<Batch, TrainError> {
+        let (ch, cw) = match picks.first() {
+            Some((seq, _)) => self.train_size(*seq),
+            None => return Err(TrainError::Config("a batch needs a sequence".into())),
+        };
+        if let Some((seq, _)) = picks.iter().find(|(s, _)| self.train_size(*s) != (ch, cw)) {
+            let (h, w) = self.train_size(*seq);
+            return Err(TrainError::Config(format!(
+                "one batch mixes training sizes {ch}x{cw} and {h}x{w}"
+            )));
+        }
         let channels = self.config.representation.channels();
         let norm = self.config.normalization;
         let steps = (0..self.config.sequence_length)
@@ -303,13 +368,13 @@ impl TrainingSet {
                 BatchStep { input, target }
             })
             .collect();
-        Batch {
+        Ok(Batch {
             steps,
             batch: picks.len(),
             channels,
             height: ch,
             width: cw,
-        }
+        })
     }
 }
 
@@ -396,7 +461,7 @@ mod tests {
     fn sequences_are_non_overlapping_windows_of_l() {
         let config = DatasetConfig {
             sequence_length: 4,
-            crop: (2, 3),
+            crop: Some((2, 3)),
             ..DatasetConfig::default()
         };
         let set =
@@ -414,7 +479,7 @@ mod tests {
     fn flip_and_crop_move_inputs_and_depth_together() {
         let config = DatasetConfig {
             sequence_length: 1,
-            crop: (2, 3),
+            crop: Some((2, 3)),
             ..DatasetConfig::default()
         };
         let set = TrainingSet::from_recordings(vec![recording(1, (4, 5))], &config).unwrap();
@@ -425,7 +490,7 @@ mod tests {
             row0: 1,
             col0: 2,
         };
-        let batch = set.batch(&[(seq, aug)]);
+        let batch = set.batch(&[(seq, aug)]).unwrap();
         // Rows 1..3; flipped columns x = 2, 3, 4 of the flipped image are 2, 1, 0 of the source.
         let step = &batch.steps[0];
         assert_eq!(&step.input[..6], &[7.0, 6.0, 5.0, 12.0, 11.0, 10.0]);
@@ -437,11 +502,94 @@ mod tests {
     #[test]
     fn a_crop_larger_than_the_sensor_is_an_error() {
         let config = DatasetConfig {
-            crop: (8, 8),
+            crop: Some((8, 8)),
             ..DatasetConfig::default()
         };
         let err = TrainingSet::from_recordings(vec![recording(1, (4, 5))], &config).unwrap_err();
         assert!(err.to_string().contains("8x8 crop"), "{err}");
+    }
+
+    #[test]
+    fn whole_frames_batch_each_size_apart() {
+        let config = DatasetConfig {
+            sequence_length: 2,
+            crop: None,
+            scales: vec![1.0, 1.5],
+            ..DatasetConfig::default()
+        };
+        // Sizes: 4x5 (3 sequences), 6x8 (2), 6x8 (2 more): 7 sequences, batches of 2.
+        let recs = vec![
+            recording(6, (4, 5)),
+            recording(4, (6, 8)),
+            recording(4, (6, 8)),
+        ];
+        let set = TrainingSet::from_recordings(recs, &config).unwrap();
+        assert_eq!(set.sequences.len(), 7);
+        assert_eq!(set.batches_per_epoch(2), 1 + 2);
+        for epoch in 0..4 {
+            let batches = set.epoch_batches(2, 9, epoch);
+            assert_eq!(batches.len(), 3);
+            let mut seen = std::collections::HashSet::new();
+            for b in &batches {
+                assert_eq!(b.len(), 2);
+                assert!(
+                    b.iter().all(|&i| seen.insert(i)),
+                    "a sequence twice in epoch {epoch}"
+                );
+                let sizes: Vec<_> = b
+                    .iter()
+                    .map(|&i| set.train_size(set.sequences[i]))
+                    .collect();
+                assert_eq!(sizes[0], sizes[1]);
+                let picks: Vec<_> = b
+                    .iter()
+                    .map(|&i| {
+                        let seq = set.sequences[i];
+                        let mut rng = ChaCha8Rng::seed_from_u64(i as u64);
+                        (seq, set.augmentation(seq, &mut rng))
+                    })
+                    .collect();
+                let batch = set.batch(&picks).unwrap();
+                assert_eq!((batch.height, batch.width), sizes[0]);
+                assert_eq!(batch.steps[0].target.len(), 2 * sizes[0].0 * sizes[0].1);
+            }
+        }
+        // One size: the shuffle cut into consecutive batches, as with a crop.
+        let one = TrainingSet::from_recordings(vec![recording(8, (4, 5))], &config).unwrap();
+        let order = epoch_order(4, 9, 1);
+        assert_eq!(
+            one.epoch_batches(2, 9, 1),
+            vec![order[..2].to_vec(), order[2..].to_vec()]
+        );
+    }
+
+    #[test]
+    fn a_batch_of_two_sizes_is_an_error() {
+        let config = DatasetConfig {
+            sequence_length: 1,
+            crop: None,
+            scales: vec![1.0],
+            ..DatasetConfig::default()
+        };
+        let set =
+            TrainingSet::from_recordings(vec![recording(1, (4, 5)), recording(1, (6, 8))], &config)
+                .unwrap();
+        let aug = Augmentation {
+            scale: 1.0,
+            flip: false,
+            row0: 0,
+            col0: 0,
+        };
+        let err = set
+            .batch(&[(set.sequences[0], aug), (set.sequences[1], aug)])
+            .unwrap_err();
+        assert!(err.to_string().contains("4x5 and 6x8"), "{err}");
+        let config = DatasetConfig {
+            scales: vec![0.9, 1.0],
+            ..config
+        };
+        let err = TrainingSet::from_recordings(vec![recording(1, (4, 5))], &config).unwrap_err();
+        assert!(err.to_string().contains("scales must be ≥ 1"), "{err}");
     }
 
     #[test]

@@ -85,6 +85,11 @@ pub struct TrainConfig {
     /// sequences (the gradients are the whole batch's either way; only the rounding differs).
     /// 0: one per core, at most one per sequence.
     pub threads: usize,
+    /// Parameters left as they are: those whose checkpoint key starts with one of these (e.g.
+    /// `head.` for the prediction head). They get no gradient, so their backward work is
+    /// skipped (the weight gradient of the head's full-resolution convolution is a quarter of
+    /// a 346×260 step).
+    pub frozen: Vec<String>,
 }
 
 impl Default for TrainConfig {
@@ -103,6 +108,7 @@ impl Default for TrainConfig {
             loss: LossConfig::default(),
             seed: 0,
             threads: 0,
+            frozen: Vec::new(),
         }
     }
 }

@@ -1,6 +1,6 @@
 //! The training loop: one [`Trainer::step`] is one optimiser step over a batch of sequences.
 
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use ndarray::Array2;
@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 
 use std::sync::{mpsc, Arc};
 
-use super::dataset::{epoch_order, mix, Augmentation, Batch, Recording, SequenceRef, TrainingSet};
+use super::dataset::{mix, Augmentation, Batch, Recording, SequenceRef, TrainingSet};
 use super::loss::{
     scalar, LossConfig, LossValues, PooledLoss, SequenceLossBuilder, ShardLoss, ShardValues,
 };
@@ -17,6 +17,7 @@ use super::schedule::OneCycle;
 use super::{Budget, TrainConfig, TrainError};
 use crate::eval::{EmptyMask, EvalConfig, Evaluator, Metrics, Units};
 use crate::model::{Ereformer, EreformerConfig, RecurrentState};
+use crate::weights::param_id_for;
 
 /// What one step did.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -77,10 +78,15 @@ impl Trainer {
                 config.data.representation, model_config.in_chans
             )));
         }
-        let per_epoch = data.sequences.len() / config.batch_size;
+        let per_epoch = data.batches_per_epoch(config.batch_size);
         if per_epoch == 0 {
+            let of_a_size = if config.data.crop.is_none() {
+                " of one size"
+            } else {
+                ""
+            };
             return Err(TrainError::Config(format!(
-                "the training set has {} sequence(s) of {} items; a batch needs {}",
+                "the training set has {} sequence(s) of {} items; a batch needs {}{of_a_size}",
                 data.sequences.len(),
                 config.data.sequence_length,
                 config.batch_size
@@ -93,6 +99,7 @@ impl Trainer {
         if total == 0 {
             return Err(TrainError::Config("nothing to train: 0 steps".into()));
         }
+        let model = freeze(model, &config.frozen)?;
         let optim = AdamWConfig::new()
             .with_beta_1(config.beta1 as f32)
             .with_beta_2(config.beta2 as f32)
@@ -142,7 +149,7 @@ impl Trainer {
     }
 
     pub fn steps_per_epoch(&self) -> u64 {
-        (self.data.sequences.len() / self.config.batch_size) as u64
+        self.data.batches_per_epoch(self.config.batch_size) as u64
     }
 
     pub fn is_done(&self) -> bool {
@@ -154,11 +161,14 @@ impl Trainer {
     fn picks(&self, step: u64) -> Vec<(SequenceRef, Augmentation)> {
         let per_epoch = self.steps_per_epoch();
         let (epoch, k) = (step / per_epoch, (step % per_epoch) as usize);
-        let order = epoch_order(self.data.sequences.len(), self.config.seed, epoch);
-        let b = self.config.batch_size;
-        (0..b)
-            .map(|j| {
-                let seq = self.data.sequences[order[k * b + j]];
+        let batches = self
+            .data
+            .epoch_batches(self.config.batch_size, self.config.seed, epoch);
+        batches[k]
+            .iter()
+            .enumerate()
+            .map(|(j, &i)| {
+                let seq = self.data.sequences[i];
                 let mut rng = ChaCha8Rng::seed_from_u64(mix(self.config.seed, step, j as u64));
                 (seq, self.data.augmentation(seq, &mut rng))
             })
@@ -212,7 +222,7 @@ impl Trainer {
         let shards: Vec<Batch> = picks
             .chunks(per_thread)
             .map(|c| self.data.batch(c))
-            .collect();
+            .collect::<Result<_, _>>()?;
         let no_steps = || TrainError::Config("a sequence needs at least one step".into());
         std::thread::scope(|scope| {
             let mut workers = Vec::new();
@@ -283,14 +293,13 @@ impl Trainer {
     }
 
     /// Runs the network over each recording from start to end with the state carried (as at
-    /// test time), on the centre crop of the training size, and scores it with the reference's
-    /// metrics (frames without pixels in a group are left out of that group).
+    /// test time), on the centre crop of the training size (whole frames when training on
+    /// whole frames), and scores it with the reference's metrics (frames without pixels in a
+    /// group are left out of that group).
     pub fn validate(&self, recordings: &[Recording]) -> Result<Validation, TrainError> {
         let model = self.model.valid();
-        let (ch, cw) = self.config.data.crop;
         let channels = self.config.data.representation.channels();
         let norm = self.config.data.normalization;
-        let res = model.resolution(ch, cw);
         let mut evaluator = Evaluator::new(EvalConfig {
             clip_distance: norm.clip_distance,
             reg_factor: norm.reg_factor,
@@ -303,6 +312,7 @@ impl Trainer {
         let mut frames = 0usize;
         for rec in recordings {
             let (h, w) = rec.size;
+            let (ch, cw) = self.config.data.crop.unwrap_or(rec.size);
             if h < ch || w < cw {
                 return Err(TrainError::Data {
                     path: rec.path.clone(),
@@ -310,6 +320,7 @@ impl Trainer {
                 });
             }
             let (r0, c0) = ((h - ch) / 2, (w - cw) / 2);
+            let res = model.resolution(ch, cw);
             let device = model.head.norm.gamma.val().device();
             let mut state = RecurrentState::default();
             for item in &rec.items {
@@ -353,6 +364,39 @@ impl Trainer {
             loss: loss_sum / frames.max(1) as f64,
         })
     }
+}
+
+/// `model` with the parameters under `prefixes` (checkpoint keys) no longer requiring a
+/// gradient; a prefix that names no parameter is an error.
+fn freeze(model: Ereformer, prefixes: &[String]) -> Result<Ereformer, TrainError> {
+    if prefixes.is_empty() {
+        return Ok(model);
+    }
+    let keys: Vec<&str> = model.keys.iter().map(|e| e.key.as_str()).collect();
+    if let Some(p) = prefixes
+        .iter()
+        .find(|p| !keys.iter().any(|k| k.starts_with(p.as_str())))
+    {
+        return Err(TrainError::Config(format!(
+            "no parameter of the network is named `{p}…` to freeze"
+        )));
+    }
+    let ids: std::collections::HashSet<ParamId> = keys
+        .iter()
+        .filter(|k| prefixes.iter().any(|p| k.starts_with(p.as_str())))
+        .map(|k| param_id_for(k))
+        .collect();
+    struct Freeze(std::collections::HashSet<ParamId>);
+    impl ModuleMapper for Freeze {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            if self.0.contains(&param.id) {
+                param.set_require_grad(false)
+            } else {
+                param
+            }
+        }
+    }
+    Ok(model.map(&mut Freeze(ids)))
 }
 
 /// Stack of a training thread: burn's backward walks the graph of L steps.
