@@ -229,16 +229,16 @@ impl TrainingSet {
                 config.scales
             )));
         }
+        if config.crop.is_none() && min_scale < 1.0 {
+            return Err(TrainError::Config(format!(
+                "whole-frame training rescales and crops back to the sensor's size: scales must be ≥ 1, got {:?}",
+                config.scales
+            )));
+        }
         let mut sequences = Vec::new();
         for (r, rec) in recordings.iter().enumerate() {
             let (ch, cw) = config.crop.unwrap_or(rec.size);
             let (h, w) = scaled(rec.size, min_scale);
-            if config.crop.is_none() && min_scale < 1.0 {
-                return Err(TrainError::Config(format!(
-                    "whole-frame training rescales and crops back to the sensor's size: scales must be ≥ 1, got {:?}",
-                    config.scales
-                )));
-            }
             if h < ch || w < cw {
                 return Err(TrainError::Data {
                     path: rec.path.clone(),
@@ -293,18 +293,7 @@ impl TrainingSet {
 
     /// Batches in every epoch (the same in each: the shuffle changes which, not how many).
     pub fn batches_per_epoch(&self, batch_size: usize) -> usize {
-        if batch_size == 0 {
-            return 0;
-        }
-        let mut counts: Vec<((usize, usize), usize)> = Vec::new();
-        for &seq in &self.sequences {
-            let size = self.train_size(seq);
-            match counts.iter_mut().find(|(s, _)| *s == size) {
-                Some((_, n)) => *n += 1,
-                None => counts.push((size, 1)),
-            }
-        }
-        counts.iter().map(|(_, n)| n / batch_size).sum()
+        self.epoch_batches(batch_size, 0, 0).len()
     }
 
     /// The mean normalised log depth of every valid ground-truth pixel (the best constant
