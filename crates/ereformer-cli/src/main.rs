@@ -64,8 +64,43 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {err:#}");
+            eprintln!("error: {}", error_chain(&err));
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// The error and its causes joined by ": ", leaving out a cause whose text the message already
+/// holds: the library's errors name their cause in their own message (for callers that print
+/// only that) and also return it as `source()`, so anyhow's `{:#}` would print it twice.
+fn error_chain(err: &anyhow::Error) -> String {
+    let mut message = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if message.is_empty() {
+            message = text;
+        } else if !message.contains(&text) {
+            message.push_str(": ");
+            message.push_str(&text);
+        }
+    }
+    message
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_chain;
+
+    #[test]
+    fn a_cause_already_in_the_message_is_not_repeated() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let named = anyhow::Error::new(io).context("w.safetensors: cannot read: no such file");
+        let err = named.context("loading weights w.safetensors");
+        assert_eq!(
+            error_chain(&err),
+            "loading weights w.safetensors: w.safetensors: cannot read: no such file"
+        );
+        let plain = anyhow::anyhow!("bad magic").context("reading x.raw");
+        assert_eq!(error_chain(&plain), "reading x.raw: bad magic");
     }
 }

@@ -809,65 +809,85 @@ fn ground_truth_from_a_separate_file_or_none() {
 }
 
 // The demo weights the README runs (`weights/ereformer-demo-sim.safetensors`) load, run, and
-// still see depth: on a simulated sequence they were not trained on, they beat the training
-// set's mean log depth as a constant prediction. Catches a broken file, a loader or fp16
-// regression, or a network change that the weights no longer fit.
+// still see depth at the sensor's own size and at a small one: on simulated sequences they were
+// not trained on, a street and a room at DAVIS346's 346x260 and a street at 128x96, each whole,
+// they beat the best constant prediction on the same frames (the sequence's own mean log depth).
+// Catches a broken file, a loader or fp16 regression, or a network change that the weights no
+// longer fit.
 
 fn demo_weights() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../weights/ereformer-demo-sim.safetensors")
 }
 
-/// The training set's mean normalised log depth (weights/README.md).
-const TRAINING_MEAN: &str = "0.470164";
-/// The bar, 30 % below the constant's Abs.Rel (measured on this clip: about 59 %).
-const ABS_REL_FRACTION: f64 = 0.7;
-/// δ<1.25 above the constant's by this much (measured: 0.49 against 0.14).
+/// Abs.Rel below this share of the constant's. Measured on these clips: 0.85 (the street's first
+/// 3 s at 346x260, before the recurrent state has settled; 0.59 over its 10 s), 0.64 (room), 0.43
+/// (128x96).
+const ABS_REL_FRACTION: f64 = 0.9;
+/// δ<1.25 above the constant's by this much (measured: 0.52 against 0.22, 0.65 against 0.42,
+/// 0.53 against 0.20).
 const DELTA_MARGIN: f64 = 0.15;
 
 #[test]
-fn demo_weights_beat_the_constant_on_a_held_out_sequence() {
+fn demo_weights_beat_the_constant_on_held_out_sequences() {
     let dir = tempfile::tempdir().unwrap();
-    let seq = dir.path().join("heldout.mcap");
-    // Seed 1000 is the held-out sequence of weights/README.md; its first 4 s here.
-    run_ok(
-        ereformer()
-            .args(["simulate", "--seed", "1000", "--resolution", "128x96"])
-            .args(["--duration", "4", "-q", "-o"])
-            .arg(&seq),
-    );
-    let depth = dir.path().join("depth.mcap");
-    run_ok(
-        ereformer()
-            .arg("infer")
-            .arg(&seq)
-            .arg("--weights")
-            .arg(demo_weights())
-            .args(["-q", "-o"])
-            .arg(&depth),
-    );
-    let json = run_ok(
-        ereformer()
-            .args(["eval", "--pred"])
-            .arg(&depth)
-            .arg("--target")
-            .arg(&seq)
-            .args(["--baseline", TRAINING_MEAN, "--json"]),
-    );
-    let m: serde_json::Value = serde_json::from_str(&json).unwrap();
-    let get = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-    let base = &m["baseline"]["metrics"];
-    let (abs_rel, base_abs_rel) = (get(&m, "abs_rel_diff"), get(base, "abs_rel_diff"));
-    let (delta, base_delta) = (
-        get(&m, "threshold_delta_1.25"),
-        get(base, "threshold_delta_1.25"),
-    );
-    assert!(m["frames"].as_u64().unwrap() >= 70, "{m}");
-    assert!(
-        abs_rel < ABS_REL_FRACTION * base_abs_rel,
-        "abs_rel {abs_rel} against the constant's {base_abs_rel}"
-    );
-    assert!(
-        delta > base_delta + DELTA_MARGIN,
-        "δ<1.25 {delta} against the constant's {base_delta}"
-    );
+    // Held-out seeds of weights/README.md (never trained on), their first seconds here.
+    for (scene, seed, size, seconds) in [
+        ("street", "424242", "346x260", "3"),
+        ("room", "6001", "346x260", "3"),
+        ("street", "6006", "128x96", "4"),
+    ] {
+        let name = format!("{scene}-{seed}-{size}");
+        let seq = dir.path().join(format!("{name}.mcap"));
+        run_ok(
+            ereformer()
+                .args([
+                    "simulate",
+                    "--scene",
+                    scene,
+                    "--seed",
+                    seed,
+                    "--resolution",
+                    size,
+                ])
+                .args(["--duration", seconds, "-q", "-o"])
+                .arg(&seq),
+        );
+        let depth = dir.path().join(format!("{name}-depth.mcap"));
+        run_ok(
+            ereformer()
+                .arg("infer")
+                .arg(&seq)
+                .arg("--weights")
+                .arg(demo_weights())
+                .args(["-q", "-o"])
+                .arg(&depth),
+        );
+        let json = run_ok(
+            ereformer()
+                .args(["eval", "--pred"])
+                .arg(&depth)
+                .arg("--target")
+                .arg(&seq)
+                .arg("--baseline-from")
+                .arg(&seq)
+                .arg("--json"),
+        );
+        let m: serde_json::Value = serde_json::from_str(&json).unwrap();
+        let get = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+        let base = &m["baseline"]["metrics"];
+        let (abs_rel, base_abs_rel) = (get(&m, "abs_rel_diff"), get(base, "abs_rel_diff"));
+        let (delta, base_delta) = (
+            get(&m, "threshold_delta_1.25"),
+            get(base, "threshold_delta_1.25"),
+        );
+        assert!(m["frames"].as_u64().unwrap() >= 50, "{name}: {m}");
+        assert!(
+            abs_rel < ABS_REL_FRACTION * base_abs_rel,
+            "{name}: abs_rel {abs_rel} against the constant's {base_abs_rel}"
+        );
+        assert!(
+            delta > base_delta + DELTA_MARGIN,
+            "{name}: δ<1.25 {delta} against the constant's {base_delta}"
+        );
+    }
 }
