@@ -50,6 +50,9 @@ pub struct Trainer {
     pub(super) device: Device,
     pub(super) step: u64,
     schedule: OneCycle,
+    /// Batches in an epoch: counted once, since the data and the batch size are fixed here and
+    /// counting walks a whole epoch's batching.
+    steps_per_epoch: u64,
     /// The training set's mean normalised log depth: the constant validation compares against.
     mean_depth: Option<f32>,
 }
@@ -114,6 +117,7 @@ impl Trainer {
             model_config,
             optim,
             schedule: OneCycle::new(config.lr, total),
+            steps_per_epoch: per_epoch as u64,
             config,
             data,
             device,
@@ -149,7 +153,7 @@ impl Trainer {
     }
 
     pub fn steps_per_epoch(&self) -> u64 {
-        self.data.batches_per_epoch(self.config.batch_size) as u64
+        self.steps_per_epoch
     }
 
     pub fn is_done(&self) -> bool {
