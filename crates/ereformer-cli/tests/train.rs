@@ -153,6 +153,8 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
             "1e-3",
             "--val-every",
             "2",
+            "--si-lambda",
+            "0.5",
             "--quiet",
         ])
         .output()
@@ -164,6 +166,10 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
     );
     let ckpt = out.join("step-000002.safetensors");
     assert!(ckpt.exists() && out.join("step-000002.optim.bpk").exists());
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("step-000002.train.json")).unwrap())
+            .unwrap();
+    assert_eq!(state["si_lambda"], 0.5, "{state}");
     let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
     let lines: Vec<serde_json::Value> = log
         .lines()
@@ -227,6 +233,44 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
         .unwrap();
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("--resume"));
+}
+
+#[test]
+fn a_scale_invariant_lambda_outside_0_to_1_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("seq.mcap");
+    TrainingMcap {
+        frames: 5,
+        height: 32,
+        width: 48,
+        t0_ns: 1_600_000_000_000_000_000,
+        period_ns: 50_000_000,
+    }
+    .write(&data);
+    let out = dir.path().join("run");
+    let run = ereformer()
+        .args([
+            "train",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args([
+            "--batch-size",
+            "1",
+            "--sequence-length",
+            "2",
+            "--crop-size",
+            "32x48",
+        ])
+        .args(["--si-lambda", "1.5", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(!run.status.success());
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(stderr.contains("λ must be in [0, 1], not 1.5"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!out.join("step-000001.safetensors").exists());
 }
 
 #[test]

@@ -8,7 +8,9 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use common::{golden, write_raw_safetensors, TrainingMcap};
 use ereformer_core::model::{Ereformer, Preset};
-use ereformer_core::train::{Budget, DatasetConfig, Recording, TrainConfig, Trainer, TrainingSet};
+use ereformer_core::train::{
+    Budget, DatasetConfig, LossConfig, Recording, TrainConfig, Trainer, TrainingSet,
+};
 use ereformer_core::weights::swin::to_microsoft;
 use ereformer_core::weights::{init_encoder, Checkpoint, TensorValues};
 
@@ -318,6 +320,57 @@ fn frozen_parameters_stay_and_the_rest_train() {
     let mut other = train(Vec::new()).unwrap();
     let err = other.restore(&ckpt).unwrap_err().to_string();
     assert!(err.contains("frozen parameters"), "{err}");
+}
+
+#[test]
+fn the_scale_invariant_lambda_is_checked_and_part_of_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = small_mcap(dir.path(), 4);
+    let device = Device::flex().autodiff();
+    let config = Preset::Tiny.config();
+    let (_, checkpoint) = Ereformer::initialize(&config, 3, &Device::flex()).unwrap();
+    let train = |lambda: f64| {
+        let model = Ereformer::load(&checkpoint, &config, &device).unwrap();
+        let data = TrainingSet::load(std::slice::from_ref(&path), &data_config(3)).unwrap();
+        let train = TrainConfig {
+            data: data_config(3),
+            batch_size: 1,
+            budget: Budget::Steps(1),
+            lr: 1e-3,
+            threads: 1,
+            loss: LossConfig {
+                lambda,
+                ..LossConfig::default()
+            },
+            ..TrainConfig::default()
+        };
+        Trainer::new(model, config.clone(), train, data)
+    };
+    for bad in [-0.1, 1.5, f64::NAN] {
+        let err = train(bad).err().unwrap().to_string();
+        assert!(err.contains("λ must be in [0, 1]"), "{bad}: {err}");
+    }
+    let mut trainer = train(0.25).unwrap();
+    let stats = trainer.step().unwrap();
+    assert!(stats.loss.is_finite());
+    let ckpt = dir.path().join("step-000001.safetensors");
+    trainer.save(&ckpt, false).unwrap();
+    let sidecar: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("step-000001.train.json")).unwrap())
+            .unwrap();
+    assert_eq!(sidecar["si_lambda"], 0.25);
+    let err = train(0.85).unwrap().restore(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("λ 0.25"), "{err}");
+    train(0.25).unwrap().restore(&ckpt).unwrap();
+    // A sidecar from before the setting existed holds the reference's λ.
+    let mut old = sidecar.clone();
+    old.as_object_mut().unwrap().remove("si_lambda");
+    std::fs::write(
+        dir.path().join("step-000001.train.json"),
+        serde_json::to_vec(&old).unwrap(),
+    )
+    .unwrap();
+    train(0.85).unwrap().restore(&ckpt).unwrap();
 }
 
 #[test]

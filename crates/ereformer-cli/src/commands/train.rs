@@ -12,7 +12,8 @@ use ereformer_core::eval::Metrics;
 use ereformer_core::model::{Ereformer, EreformerConfig, Preset};
 use ereformer_core::tensors::Representation;
 use ereformer_core::train::{
-    run, Budget, DatasetConfig, Recording, RunEvent, RunOptions, TrainConfig, Trainer, TrainingSet,
+    run, Budget, DatasetConfig, LossConfig, Recording, RunEvent, RunOptions, TrainConfig, Trainer,
+    TrainingSet,
 };
 use ereformer_core::weights::{init_encoder, Checkpoint};
 
@@ -86,6 +87,11 @@ pub struct TrainArgs {
     /// Global gradient-norm limit; 0 for none.
     #[arg(long, default_value_t = 0.1)]
     pub grad_clip: f64,
+    /// λ of the scale-invariant loss, mean(δ²) − λ·mean(δ)² in log depth, in [0, 1]: the share
+    /// of an error in the overall scale that goes unpunished (the reference's 0.85); lower
+    /// values weigh the absolute scale, which Abs.Rel and δ < 1.25 measure, more.
+    #[arg(long, value_name = "λ", default_value_t = 0.85)]
+    pub si_lambda: f64,
     /// Seeds the sequence order and the augmentations.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -186,6 +192,12 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
             args.out.display()
         );
     }
+    // Before the data is loaded, which can take minutes.
+    let loss = LossConfig {
+        lambda: args.si_lambda,
+        ..LossConfig::default()
+    };
+    loss.check()?;
     keep_freed_memory();
     let device = args.device.device()?.autodiff();
     let (checkpoint, model_config) = starting_point(&args)?;
@@ -226,6 +238,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
         seed: args.seed,
         threads: args.threads.unwrap_or(0),
         frozen: args.freeze.clone(),
+        loss,
         ..TrainConfig::default()
     };
     let items: usize = data.recordings.iter().map(|r| r.items.len()).sum();

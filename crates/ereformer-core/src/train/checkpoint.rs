@@ -34,6 +34,14 @@ pub struct TrainState {
     /// Key prefixes of the parameters the run leaves as they are.
     #[serde(default)]
     pub frozen: Vec<String>,
+    /// λ of the scale-invariant loss (sidecars written before it was a setting hold the
+    /// reference's 0.85, the only value then).
+    #[serde(default = "reference_lambda")]
+    pub si_lambda: f64,
+}
+
+fn reference_lambda() -> f64 {
+    super::LossConfig::default().lambda
 }
 
 /// The sidecar paths of a weights file: `x.safetensors` → `x.optim.bpk`, `x.train.json`.
@@ -71,6 +79,7 @@ impl Trainer {
             crop: self.config.data.crop,
             lr: self.config.lr,
             frozen: self.config.frozen.clone(),
+            si_lambda: self.config.loss.lambda,
         }
     }
 
@@ -157,6 +166,13 @@ impl Trainer {
                 "frozen parameters",
                 format!("{:?}", state.frozen),
                 format!("{:?}", mine.frozen),
+            ));
+        }
+        if state.si_lambda != mine.si_lambda {
+            return Err(mismatch(
+                "the scale-invariant loss's λ",
+                state.si_lambda.to_string(),
+                mine.si_lambda.to_string(),
             ));
         }
         let bytes = std::fs::read(&optim_path).map_err(|e| err(&optim_path, e))?;

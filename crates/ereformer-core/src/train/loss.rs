@@ -10,12 +10,16 @@ use burn::tensor::module::{avg_pool2d, conv2d};
 use burn::tensor::ops::{AvgPoolOptions, ConvOptions};
 use burn::tensor::{Tensor, TensorData};
 
+use super::TrainError;
+
 /// Weights of the loss (the reference's defaults).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LossConfig {
     /// Factor in front of the scale-invariant term's square root (10).
     pub si_weight: f64,
-    /// λ of `mean(δ²) − λ·mean(δ)²` (0.85).
+    /// λ of `mean(δ²) − λ·mean(δ)²` (0.85): the share of a prediction's error in its overall
+    /// log scale (the mean of δ) that the loss leaves unpunished. 0 makes the term an RMS of δ
+    /// in log depth, 1 a purely scale-invariant one.
     pub lambda: f64,
     /// Weight of the multi-scale gradient loss (0.25).
     pub gradient_weight: f64,
@@ -30,6 +34,21 @@ impl Default for LossConfig {
             lambda: 0.85,
             gradient_weight: 0.25,
             gradient_scales: [1, 2, 4, 8],
+        }
+    }
+}
+
+impl LossConfig {
+    /// Refuses a λ outside [0, 1]: above 1 the scale-invariant term's variance can go negative
+    /// (and is floored, with no gradient), below 0 it rewards a wrong scale.
+    pub fn check(&self) -> Result<(), TrainError> {
+        if (0.0..=1.0).contains(&self.lambda) {
+            Ok(())
+        } else {
+            Err(TrainError::Config(format!(
+                "the scale-invariant loss's λ must be in [0, 1], not {}",
+                self.lambda
+            )))
         }
     }
 }
@@ -433,6 +452,32 @@ mod tests {
         let target = map(&[0.3, 0.0, 0.6, f32::NAN, 1.0, 0.0], 2, 3);
         let v = scalar(scale_invariant(pred, target, &LossConfig::default()));
         assert!((v - 1.089_724_7).abs() < 1e-5, "{v}");
+    }
+
+    #[test]
+    fn lambda_sets_how_much_a_wrong_scale_costs() {
+        // A prediction off by a constant 0.2 in log depth everywhere: δ = 0.2, so mean δ² =
+        // mean(δ)² = 0.04 and the term is 10·sqrt((1 − λ)·0.04) = 2·sqrt(1 − λ).
+        let pred = map(&[0.5, 0.6, 0.7, 0.8], 2, 2);
+        let target = map(&[0.3, 0.4, 0.5, 0.6], 2, 2);
+        for (lambda, want) in [
+            (0.0, 2.0),
+            (0.85, 2.0 * 0.15f64.sqrt()),
+            (0.5, 2.0 * 0.5f64.sqrt()),
+        ] {
+            let config = LossConfig {
+                lambda,
+                ..LossConfig::default()
+            };
+            let v = scalar(scale_invariant(pred.clone(), target.clone(), &config));
+            assert!((v - want).abs() < 1e-4, "λ {lambda}: {v} against {want}");
+        }
+        // At λ = 1 only the floor is left: a constant offset costs nothing.
+        let config = LossConfig {
+            lambda: 1.0,
+            ..LossConfig::default()
+        };
+        assert!(scalar(scale_invariant(pred, target, &config)) < 1e-4);
     }
 
     #[test]

@@ -74,6 +74,7 @@ impl Trainer {
         if config.batch_size == 0 {
             return Err(TrainError::Config("the batch size must be ≥ 1".into()));
         }
+        config.loss.check()?;
         let channels = config.data.representation.channels();
         if channels != model_config.in_chans {
             return Err(TrainError::Config(format!(
