@@ -22,6 +22,13 @@ fn model_config(path: &std::path::Path) -> serde_json::Value {
     config["model"].clone()
 }
 
+/// `frames` depth maps of 32x48 at 20 Hz with events between them, as `dir/seq.mcap`.
+fn small_recording(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
+    let data = dir.join("seq.mcap");
+    TrainingMcap::small(frames).write(&data);
+    data
+}
+
 #[test]
 fn shape_options_are_checked_and_only_shape_fresh_weights() {
     let dir = tempfile::tempdir().unwrap();
@@ -77,15 +84,7 @@ fn shape_options_are_checked_and_only_shape_fresh_weights() {
     assert_eq!(model["depth"], serde_json::json!([1, 1, 2, 1]), "{model}");
 
     // Weights from a file already have a shape.
-    let data = dir.path().join("seq.mcap");
-    TrainingMcap {
-        frames: 3,
-        height: 32,
-        width: 48,
-        t0_ns: 1_600_000_000_000_000_000,
-        period_ns: 50_000_000,
-    }
-    .write(&data);
+    let data = small_recording(dir.path(), 3);
     let clash = ereformer()
         .args([
             "train",
@@ -108,15 +107,7 @@ fn shape_options_are_checked_and_only_shape_fresh_weights() {
 #[test]
 fn two_steps_write_a_loadable_checkpoint_and_a_log() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("seq.mcap");
-    TrainingMcap {
-        frames: 5,
-        height: 32,
-        width: 48,
-        t0_ns: 1_600_000_000_000_000_000,
-        period_ns: 50_000_000,
-    }
-    .write(&data);
+    let data = small_recording(dir.path(), 5);
     let out = dir.path().join("run");
     let status = ereformer()
         .args([
@@ -238,15 +229,7 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
 #[test]
 fn a_scale_invariant_lambda_outside_0_to_1_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("seq.mcap");
-    TrainingMcap {
-        frames: 5,
-        height: 32,
-        width: 48,
-        t0_ns: 1_600_000_000_000_000_000,
-        period_ns: 50_000_000,
-    }
-    .write(&data);
+    let data = small_recording(dir.path(), 5);
     let out = dir.path().join("run");
     let run = ereformer()
         .args([

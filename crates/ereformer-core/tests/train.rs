@@ -9,21 +9,14 @@ use burn::tensor::{Device, Tensor};
 use common::{golden, write_raw_safetensors, TrainingMcap};
 use ereformer_core::model::{Ereformer, Preset};
 use ereformer_core::train::{
-    Budget, DatasetConfig, LossConfig, Recording, TrainConfig, Trainer, TrainingSet,
+    Budget, DatasetConfig, LossConfig, Recording, TrainConfig, TrainError, Trainer, TrainingSet,
 };
 use ereformer_core::weights::swin::to_microsoft;
 use ereformer_core::weights::{init_encoder, Checkpoint, TensorValues};
 
 fn small_mcap(dir: &std::path::Path, frames: usize) -> std::path::PathBuf {
     let path = dir.join("train.mcap");
-    TrainingMcap {
-        frames,
-        height: 32,
-        width: 48,
-        t0_ns: 1_600_000_000_000_000_000,
-        period_ns: 50_000_000,
-    }
-    .write(&path);
+    TrainingMcap::small(frames).write(&path);
     path
 }
 
@@ -276,27 +269,36 @@ fn whole_frames_of_two_sensor_sizes_train_and_validate_at_their_own_size() {
     assert!(err.contains("whole frames"), "{err}");
 }
 
+/// A tiny-preset trainer from `checkpoint` on `path` (batch 1, 3 bins, one thread, lr 1e-3,
+/// `steps` steps), with `settings` applied to its configuration.
+fn trainer_from(
+    checkpoint: &Checkpoint,
+    path: &std::path::Path,
+    steps: u64,
+    settings: impl FnOnce(&mut TrainConfig),
+) -> Result<Trainer, TrainError> {
+    let config = Preset::Tiny.config();
+    let model = Ereformer::load(checkpoint, &config, &Device::flex().autodiff()).unwrap();
+    let data = TrainingSet::load(&[path.to_owned()], &data_config(3)).unwrap();
+    let mut train = TrainConfig {
+        data: data_config(3),
+        batch_size: 1,
+        budget: Budget::Steps(steps),
+        lr: 1e-3,
+        threads: 1,
+        ..TrainConfig::default()
+    };
+    settings(&mut train);
+    Trainer::new(model, config, train, data)
+}
+
 #[test]
 fn frozen_parameters_stay_and_the_rest_train() {
     let dir = tempfile::tempdir().unwrap();
     let path = small_mcap(dir.path(), 4);
-    let device = Device::flex().autodiff();
-    let config = Preset::Tiny.config();
-    let (_, checkpoint) = Ereformer::initialize(&config, 3, &Device::flex()).unwrap();
-    let train = |frozen: Vec<String>| {
-        let model = Ereformer::load(&checkpoint, &config, &device).unwrap();
-        let data = TrainingSet::load(std::slice::from_ref(&path), &data_config(3)).unwrap();
-        let train = TrainConfig {
-            data: data_config(3),
-            batch_size: 1,
-            budget: Budget::Steps(2),
-            lr: 1e-3,
-            threads: 1,
-            frozen,
-            ..TrainConfig::default()
-        };
-        Trainer::new(model, config.clone(), train, data)
-    };
+    let (_, checkpoint) =
+        Ereformer::initialize(&Preset::Tiny.config(), 3, &Device::flex()).unwrap();
+    let train = |frozen: Vec<String>| trainer_from(&checkpoint, &path, 2, |c| c.frozen = frozen);
     let err = train(vec!["nothing.".into()]).err().unwrap().to_string();
     assert!(err.contains("`nothing.…`"), "{err}");
     let mut trainer = train(vec!["head.".into(), "conv2d0.".into()]).unwrap();
@@ -326,25 +328,15 @@ fn frozen_parameters_stay_and_the_rest_train() {
 fn the_scale_invariant_lambda_is_checked_and_part_of_the_run() {
     let dir = tempfile::tempdir().unwrap();
     let path = small_mcap(dir.path(), 4);
-    let device = Device::flex().autodiff();
-    let config = Preset::Tiny.config();
-    let (_, checkpoint) = Ereformer::initialize(&config, 3, &Device::flex()).unwrap();
+    let (_, checkpoint) =
+        Ereformer::initialize(&Preset::Tiny.config(), 3, &Device::flex()).unwrap();
     let train = |lambda: f64| {
-        let model = Ereformer::load(&checkpoint, &config, &device).unwrap();
-        let data = TrainingSet::load(std::slice::from_ref(&path), &data_config(3)).unwrap();
-        let train = TrainConfig {
-            data: data_config(3),
-            batch_size: 1,
-            budget: Budget::Steps(1),
-            lr: 1e-3,
-            threads: 1,
-            loss: LossConfig {
+        trainer_from(&checkpoint, &path, 1, |c| {
+            c.loss = LossConfig {
                 lambda,
                 ..LossConfig::default()
-            },
-            ..TrainConfig::default()
-        };
-        Trainer::new(model, config.clone(), train, data)
+            }
+        })
     };
     for bad in [-0.1, 1.5, f64::NAN] {
         let err = train(bad).err().unwrap().to_string();

@@ -89,6 +89,17 @@ pub struct TrainingMcap {
 }
 
 impl TrainingMcap {
+    /// `frames` depth maps of 32x48 at 20 Hz, the training tests' small recording.
+    pub fn small(frames: usize) -> Self {
+        Self {
+            frames,
+            height: 32,
+            width: 48,
+            t0_ns: 1_600_000_000_000_000_000,
+            period_ns: 50_000_000,
+        }
+    }
+
     pub fn depth(&self, k: usize) -> ndarray::Array2<f32> {
         ndarray::Array2::from_shape_fn((self.height, self.width), |(y, x)| {
             if x == 0 && y == 0 {
