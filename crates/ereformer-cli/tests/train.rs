@@ -146,6 +146,8 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
             "2",
             "--si-lambda",
             "0.5",
+            "--loss-window",
+            "16x24",
             "--quiet",
         ])
         .output()
@@ -161,6 +163,7 @@ fn two_steps_write_a_loadable_checkpoint_and_a_log() {
         serde_json::from_slice(&std::fs::read(out.join("step-000002.train.json")).unwrap())
             .unwrap();
     assert_eq!(state["si_lambda"], 0.5, "{state}");
+    assert_eq!(state["loss_window"], serde_json::json!([16, 24]), "{state}");
     let log = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
     let lines: Vec<serde_json::Value> = log
         .lines()

@@ -1,13 +1,14 @@
 //! Training: pairing bins with depth stamps, a loss that falls on a fixed sequence, exact
-//! resumption, and the Microsoft Swin encoder round trip.
+//! resumption, the loss on a window, and the Microsoft Swin encoder round trip.
 
 mod common;
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Distribution, Tensor};
 use common::{golden, write_raw_safetensors, TrainingMcap};
-use ereformer_core::model::{Ereformer, Preset};
+use ereformer_core::model::head::PixelWindow;
+use ereformer_core::model::{Ereformer, Preset, RecurrentState};
 use ereformer_core::train::{
     Budget, DatasetConfig, LossConfig, Recording, TrainConfig, TrainError, Trainer, TrainingSet,
 };
@@ -363,6 +364,112 @@ fn the_scale_invariant_lambda_is_checked_and_part_of_the_run() {
     )
     .unwrap();
     train(0.85).unwrap().restore(&ckpt).unwrap();
+}
+
+#[test]
+fn the_heads_windows_are_those_windows_of_the_whole_depth() {
+    let device = Device::flex();
+    let config = Preset::Tiny.config();
+    let (model, _) = Ereformer::initialize(&config, 5, &device).unwrap();
+    let (h, w) = (32, 48);
+    let res = model.resolution(h, w);
+    let window = |row0, col0, height, width| PixelWindow {
+        row0,
+        col0,
+        height,
+        width,
+    };
+    // Corners (where the border the 3×3 convolution reads is the map's zero padding), the
+    // inside, and the whole frame; two items with different windows in one batch.
+    let pairs = [
+        [window(0, 0, 8, 12), window(24, 36, 8, 12)],
+        [window(5, 7, 8, 12), window(0, 36, 8, 12)],
+        [window(0, 0, h, w), window(0, 0, h, w)],
+    ];
+    device.seed(11);
+    let input = Tensor::<4>::random([2, 3, h, w], Distribution::Uniform(0.0, 1.0), &device);
+    let (whole, whole_state) = model.forward(input.clone(), &RecurrentState::default(), &res, None);
+    for windows in pairs {
+        let (part, state) =
+            model.forward_windows(input.clone(), &RecurrentState::default(), &res, &windows);
+        let (wh, ww) = (windows[0].height, windows[0].width);
+        assert_eq!(part.dims(), [2, 1, wh, ww]);
+        for (i, win) in windows.iter().enumerate() {
+            let expected = whole.clone().slice([
+                i..i + 1,
+                0..1,
+                win.row0..win.row0 + wh,
+                win.col0..win.col0 + ww,
+            ]);
+            let got = part.clone().slice([i..i + 1, 0..1, 0..wh, 0..ww]);
+            let (e, g) = (
+                expected.into_data().try_into_vec::<f32>().unwrap(),
+                got.into_data().try_into_vec::<f32>().unwrap(),
+            );
+            let diff = common::max_abs_diff(&e, &g);
+            assert!(diff < 1e-5, "{win:?}: {diff}");
+        }
+        // The state does not depend on the head.
+        let (a, b) = (state.states.unwrap(), whole_state.states.clone().unwrap());
+        for (x, y) in a.into_iter().zip(b) {
+            assert_eq!(x.into_data(), y.into_data());
+        }
+    }
+}
+
+#[test]
+fn a_loss_window_is_checked_trains_and_is_part_of_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = small_mcap(dir.path(), 4);
+    let (_, checkpoint) =
+        Ereformer::initialize(&Preset::Tiny.config(), 3, &Device::flex()).unwrap();
+    let train = |window: Option<(usize, usize)>| {
+        trainer_from(&checkpoint, &path, 1, |c| c.loss_window = window)
+    };
+    let err = train(Some((0, 8))).err().unwrap().to_string();
+    assert!(err.contains("loss window 0x8 is empty"), "{err}");
+    // A window of the whole 32x48 frame is the whole-frame loss (rounding aside), with its
+    // gradients; a larger one is cut to the frame.
+    let whole = train(None).unwrap();
+    let (loss, grads) = whole.gradients().unwrap();
+    for size in [(32, 48), (40, 60)] {
+        let framed = train(Some(size)).unwrap();
+        let (framed_loss, framed_grads) = framed.gradients().unwrap();
+        assert!(
+            (framed_loss.total - loss.total).abs() < 1e-5 * loss.total.abs(),
+            "{size:?}: {} against {}",
+            framed_loss.total,
+            loss.total
+        );
+        let (a, b) = (
+            gradients_of(&whole, &grads),
+            gradients_of(&framed, &framed_grads),
+        );
+        assert_eq!(a.len(), b.len());
+        for (a, b) in a.iter().zip(&b) {
+            let scale = a.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+            assert!(common::max_abs_diff(a, b) < 1e-3 * scale);
+        }
+    }
+    // A smaller window is another loss, the same on every run of the same seed.
+    let (small, again) = (
+        train(Some((16, 24))).unwrap().gradients().unwrap().0,
+        train(Some((16, 24))).unwrap().gradients().unwrap().0,
+    );
+    assert!(small.total.is_finite());
+    assert_ne!(small.total, loss.total);
+    assert_eq!(small.total, again.total);
+    let mut trainer = train(Some((16, 24))).unwrap();
+    trainer.step().unwrap();
+    let ckpt = dir.path().join("step-000001.safetensors");
+    trainer.save(&ckpt, false).unwrap();
+    let sidecar: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("step-000001.train.json")).unwrap())
+            .unwrap();
+    assert_eq!(sidecar["loss_window"], serde_json::json!([16, 24]));
+    let err = train(None).unwrap().restore(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("a 16x24 window"), "{err}");
+    train(Some((16, 24))).unwrap().restore(&ckpt).unwrap();
 }
 
 #[test]

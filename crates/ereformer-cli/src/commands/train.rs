@@ -84,6 +84,12 @@ pub struct TrainArgs {
     /// larger size: their weight gradient is a quarter of a 346x260 step).
     #[arg(long, value_delimiter = ',', value_name = "PREFIX")]
     pub freeze: Vec<String>,
+    /// The loss on a window of HxW pixels of each frame (a fresh place for every sequence and
+    /// step; each side at most the frame's) instead of the whole frame. The network still sees
+    /// whole frames; the head's full-resolution part, most of a step's work at 346x260, runs
+    /// on the window only, so a step costs less at the price of fewer pixels supervised.
+    #[arg(long, value_name = "HxW", value_parser = super::infer::parse_size)]
+    pub loss_window: Option<(usize, usize)>,
     /// Global gradient-norm limit; 0 for none.
     #[arg(long, default_value_t = 0.1)]
     pub grad_clip: f64,
@@ -238,6 +244,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
         seed: args.seed,
         threads: args.threads.unwrap_or(0),
         frozen: args.freeze.clone(),
+        loss_window: args.loss_window,
         loss,
         ..TrainConfig::default()
     };

@@ -13,7 +13,7 @@ use super::casc::CrossSwinBlock;
 use super::config::EreformerConfig;
 use super::grid::{Grid, MergeLayout, SplitLayout, WindowLayout};
 use super::grvit::Grvit;
-use super::head::Head;
+use super::head::{Head, PixelWindow};
 use super::interpolate::{BicubicResize, Corners};
 use super::patch_embed::PatchEmbed;
 use super::patch_merge::PatchMerging;
@@ -389,7 +389,31 @@ impl Ereformer {
         input: Tensor<4>,
         state: &RecurrentState,
         res: &Resolution<TensorTables>,
+        trace: Option<&mut Trace>,
+    ) -> (Tensor<4>, RecurrentState) {
+        self.run(input, state, res, trace, None)
+    }
+
+    /// [`Ereformer::forward`] with the depth of one window per batch item only, `[B, 1, h, w]`
+    /// ([`Head::forward_window`]): the network runs on the whole frame, and the head's
+    /// full-resolution part on the windows. What training with `loss_window` differentiates.
+    pub fn forward_windows(
+        &self,
+        input: Tensor<4>,
+        state: &RecurrentState,
+        res: &Resolution<TensorTables>,
+        windows: &[PixelWindow],
+    ) -> (Tensor<4>, RecurrentState) {
+        self.run(input, state, res, None, Some(windows))
+    }
+
+    fn run(
+        &self,
+        input: Tensor<4>,
+        state: &RecurrentState,
+        res: &Resolution<TensorTables>,
         mut trace: Option<&mut Trace>,
+        windows: Option<&[PixelWindow]>,
     ) -> (Tensor<4>, RecurrentState) {
         let t = &mut trace;
         let tables = &res.tables;
@@ -470,6 +494,14 @@ impl Ereformer {
                 }
                 Op::Head { names } => {
                     let y = values.take(Value::Running);
+                    if let Some(windows) = windows {
+                        let grid = res.grids[0];
+                        let depth = self
+                            .head
+                            .forward_window(y, grid, &tables.head_resize, windows);
+                        values.depth = Some(depth);
+                        continue;
+                    }
                     let head = self.head.forward(y, res.grids[0], &tables.head_resize);
                     Trace::record(t, &names.norm, || super::snapshot(&head.norm));
                     Trace::record(t, &names.unflatten, || super::snapshot(&head.unflatten));

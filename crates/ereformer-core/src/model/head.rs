@@ -5,6 +5,8 @@ use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::nn::LayerNorm;
 use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
 use burn::tensor::Tensor;
 
 use super::grid::Grid;
@@ -22,6 +24,16 @@ pub struct HeadOutput {
     pub conv2d0: Tensor<4>,
     pub resized: Tensor<4>,
     pub depth: Tensor<4>,
+}
+
+/// A window of the full-resolution depth map: rows `row0..row0 + height`, columns
+/// `col0..col0 + width`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PixelWindow {
+    pub row0: usize,
+    pub col0: usize,
+    pub height: usize,
+    pub width: usize,
 }
 
 #[derive(Module, Debug)]
@@ -64,5 +76,51 @@ impl Head {
             resized,
             depth,
         }
+    }
+
+    /// The depth of one window per batch item, `[B, 1, h, w]` (all windows of one size), equal
+    /// to those windows of [`Head::forward`]'s depth: the full-resolution part of the head, the
+    /// resize and the two convolutions that make most of the network's work at a sensor's size,
+    /// runs on the window and a one-pixel border only (zeros beyond the map's edges, as the
+    /// 3×3 convolution's padding), not on the whole map. For training on whole frames with the
+    /// loss on a window of each.
+    pub fn forward_window(
+        &self,
+        y: Tensor<3>,
+        grid: Grid,
+        resize: &BicubicResize,
+        windows: &[PixelWindow],
+    ) -> Tensor<4> {
+        let [b, _, c] = y.dims();
+        assert_eq!(windows.len(), b, "one window per batch item");
+        let unflatten = self
+            .norm
+            .forward(y)
+            .swap_dims(1, 2)
+            .reshape([b, c, grid.h, grid.w]);
+        let conv2d0 = self.conv2d0.forward(unflatten);
+        let [_, c0, h0, w0] = conv2d0.dims();
+        // The 3×3 convolution's zero padding is in the window's border rows and columns.
+        let unpadded = ConvOptions::new([1, 1], [0, 0], [1, 1], 1);
+        let depth = windows
+            .iter()
+            .enumerate()
+            .map(|(i, win)| {
+                let (r, k) = (win.row0 as isize, win.col0 as isize);
+                let resized = resize.forward_window(
+                    conv2d0.clone().slice([i..i + 1, 0..c0, 0..h0, 0..w0]),
+                    r - 1..r + win.height as isize + 1,
+                    k - 1..k + win.width as isize + 1,
+                );
+                let hidden = conv2d(
+                    resized,
+                    self.conv1.weight.val(),
+                    self.conv1.bias.as_ref().map(|p| p.val()),
+                    unpadded.clone(),
+                );
+                sigmoid(self.conv2.forward(relu(hidden)))
+            })
+            .collect();
+        Tensor::cat(depth, 0)
     }
 }

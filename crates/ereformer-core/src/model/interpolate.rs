@@ -3,6 +3,8 @@
 //! A separable resize `out = R_y · in · R_xᵀ` is two matrix products, so the same code runs on
 //! every backend and in autodiff, and the matrices are built once per input size.
 
+use std::ops::Range;
+
 use burn::tensor::{Device, Tensor, TensorData};
 
 const A: f64 = -0.75;
@@ -61,6 +63,19 @@ pub fn bicubic_matrix(n: usize, m: usize, corners: Corners) -> Vec<f32> {
     matrix.into_iter().map(|v| v as f32).collect()
 }
 
+/// Rows `range` of a row-major matrix with `n` columns; rows outside it are zeros.
+fn window_rows(matrix: &[f32], n: usize, range: Range<isize>) -> Vec<f32> {
+    let m = (matrix.len() / n.max(1)) as isize;
+    let mut out = vec![0.0f32; range.len() * n];
+    for (i, row) in range.enumerate() {
+        if (0..m).contains(&row) {
+            let row = row as usize;
+            out[i * n..(i + 1) * n].copy_from_slice(&matrix[row * n..(row + 1) * n]);
+        }
+    }
+    out
+}
+
 /// Bicubic resize of the last two axes of `[.., h, w]` maps, precomputed for one size pair.
 #[derive(Debug, Clone)]
 pub struct BicubicResize {
@@ -68,6 +83,10 @@ pub struct BicubicResize {
     rows: Tensor<4>,
     /// `[1, 1, w, W_out]` (transposed, so the product is `x · cols`)
     cols: Tensor<4>,
+    /// The same two matrices on the host, `[H_out, h]` and `[W_out, w]`, from which
+    /// [`BicubicResize::forward_window`] takes the rows of a window.
+    row_weights: Vec<f32>,
+    col_weights: Vec<f32>,
     pub from: (usize, usize),
     pub to: (usize, usize),
 }
@@ -79,16 +98,48 @@ impl BicubicResize {
         corners: Corners,
         device: &Device,
     ) -> Self {
-        let rows = bicubic_matrix(from.0, to.0, corners);
-        let cols = bicubic_matrix(from.1, to.1, corners);
-        let rows = Tensor::<2>::from_data(TensorData::new(rows, [to.0, from.0]), device);
-        let cols = Tensor::<2>::from_data(TensorData::new(cols, [to.1, from.1]), device);
+        let row_weights = bicubic_matrix(from.0, to.0, corners);
+        let col_weights = bicubic_matrix(from.1, to.1, corners);
+        let rows = TensorData::new(row_weights.clone(), [to.0, from.0]);
+        let cols = TensorData::new(col_weights.clone(), [to.1, from.1]);
+        let rows = Tensor::<2>::from_data(rows, device);
+        let cols = Tensor::<2>::from_data(cols, device);
         Self {
             rows: rows.unsqueeze(),
             cols: cols.transpose().unsqueeze(),
+            row_weights,
+            col_weights,
             from,
             to,
         }
+    }
+
+    /// Rows `rows` and columns `cols` of the resized map, as signed ranges that may reach past
+    /// its edges: positions outside it come out 0 (a convolution's zero padding), the others
+    /// as [`BicubicResize::forward`] computes them, without computing the rest of the map.
+    pub fn forward_window(
+        &self,
+        x: Tensor<4>,
+        rows: Range<isize>,
+        cols: Range<isize>,
+    ) -> Tensor<4> {
+        let [b, c, _, _] = x.dims();
+        let device = x.device();
+        let (h, w) = (rows.len(), cols.len());
+        let row_m = window_rows(&self.row_weights, self.from.0, rows);
+        let col_m = window_rows(&self.col_weights, self.from.1, cols);
+        let row_m = Tensor::<2>::from_data(TensorData::new(row_m, [h, self.from.0]), &device);
+        let col_m = Tensor::<2>::from_data(TensorData::new(col_m, [w, self.from.1]), &device);
+        let x = x.matmul(
+            col_m
+                .transpose()
+                .unsqueeze::<4>()
+                .expand([b, c, self.from.1, w]),
+        );
+        row_m
+            .unsqueeze::<4>()
+            .expand([b, c, h, self.from.0])
+            .matmul(x)
     }
 
     /// `[B, C, h, w]` → `[B, C, H_out, W_out]`.

@@ -38,6 +38,10 @@ pub struct TrainState {
     /// reference's 0.85, the only value then).
     #[serde(default = "reference_lambda")]
     pub si_lambda: f64,
+    /// The size of the window the loss is on, `None` for whole frames (also what sidecars
+    /// written before it was a setting mean).
+    #[serde(default)]
+    pub loss_window: Option<(usize, usize)>,
 }
 
 fn reference_lambda() -> f64 {
@@ -80,6 +84,7 @@ impl Trainer {
             lr: self.config.lr,
             frozen: self.config.frozen.clone(),
             si_lambda: self.config.loss.lambda,
+            loss_window: self.config.loss_window,
         }
     }
 
@@ -173,6 +178,17 @@ impl Trainer {
                 "the scale-invariant loss's λ",
                 state.si_lambda.to_string(),
                 mine.si_lambda.to_string(),
+            ));
+        }
+        if state.loss_window != mine.loss_window {
+            let describe = |w: Option<(usize, usize)>| match w {
+                Some((h, w)) => format!("a {h}x{w} window"),
+                None => "whole frames".into(),
+            };
+            return Err(mismatch(
+                "the loss on",
+                describe(state.loss_window),
+                describe(mine.loss_window),
             ));
         }
         let bytes = std::fs::read(&optim_path).map_err(|e| err(&optim_path, e))?;

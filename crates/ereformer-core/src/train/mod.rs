@@ -90,6 +90,12 @@ pub struct TrainConfig {
     /// skipped (the weight gradient of the head's full-resolution convolution is a quarter of
     /// a 346×260 step).
     pub frozen: Vec<String>,
+    /// The loss on a window of this size (rows, columns; each side at most the frame's) of every
+    /// frame, placed at random per sequence and step, instead of on the whole frame. The
+    /// network still runs on whole frames (its position embeddings and attention see what they
+    /// see at test time); only the head's full-resolution part, most of a step's work at a
+    /// sensor's size, is computed on the window alone. `None`: the whole frame.
+    pub loss_window: Option<(usize, usize)>,
 }
 
 impl Default for TrainConfig {
@@ -109,6 +115,7 @@ impl Default for TrainConfig {
             seed: 0,
             threads: 0,
             frozen: Vec::new(),
+            loss_window: None,
         }
     }
 }

@@ -4,7 +4,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 use ndarray::Array2;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use std::sync::{mpsc, Arc};
@@ -16,8 +16,17 @@ use super::loss::{
 use super::schedule::OneCycle;
 use super::{Budget, TrainConfig, TrainError};
 use crate::eval::{EmptyMask, EvalConfig, Evaluator, Metrics, Units};
+use crate::model::head::PixelWindow;
 use crate::model::{Ereformer, EreformerConfig, RecurrentState};
 use crate::weights::param_id_for;
+
+/// One sequence of a step's batch, how it is transformed and, with a loss window, where
+/// the window is at each of its steps.
+struct Pick {
+    seq: SequenceRef,
+    augmentation: Augmentation,
+    windows: Option<Vec<PixelWindow>>,
+}
 
 /// What one step did.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -75,6 +84,13 @@ impl Trainer {
             return Err(TrainError::Config("the batch size must be ≥ 1".into()));
         }
         config.loss.check()?;
+        if let Some((h, w)) = config.loss_window {
+            if h == 0 || w == 0 {
+                return Err(TrainError::Config(format!(
+                    "the loss window {h}x{w} is empty; each side must be ≥ 1"
+                )));
+            }
+        }
         let channels = config.data.representation.channels();
         if channels != model_config.in_chans {
             return Err(TrainError::Config(format!(
@@ -163,7 +179,7 @@ impl Trainer {
 
     /// The sequences and augmentations of step `step`: a function of the seed and the step
     /// alone, which is the whole random state a resumed run needs.
-    fn picks(&self, step: u64) -> Vec<(SequenceRef, Augmentation)> {
+    fn picks(&self, step: u64) -> Vec<Pick> {
         let per_epoch = self.steps_per_epoch();
         let (epoch, k) = (step / per_epoch, (step % per_epoch) as usize);
         let batches = self
@@ -175,7 +191,20 @@ impl Trainer {
             .map(|(j, &i)| {
                 let seq = self.data.sequences[i];
                 let mut rng = ChaCha8Rng::seed_from_u64(mix(self.config.seed, step, j as u64));
-                (seq, self.data.augmentation(seq, &mut rng))
+                let augmentation = self.data.augmentation(seq, &mut rng);
+                // Drawn after the augmentation, which is therefore the same with and
+                // without a loss window.
+                let windows = self.config.loss_window.map(|size| {
+                    let frame = self.data.train_size(seq);
+                    (0..self.config.data.sequence_length)
+                        .map(|_| random_window(frame, size, &mut rng))
+                        .collect()
+                });
+                Pick {
+                    seq,
+                    augmentation,
+                    windows,
+                }
             })
             .collect()
     }
@@ -224,14 +253,18 @@ impl Trainer {
     pub fn gradients(&self) -> Result<(LossValues, GradientsParams), TrainError> {
         let picks = self.picks(self.step);
         let per_thread = picks.len().div_ceil(self.threads());
-        let shards: Vec<Batch> = picks
+        let shards: Vec<(Batch, Option<Vec<Vec<PixelWindow>>>)> = picks
             .chunks(per_thread)
-            .map(|c| self.data.batch(c))
-            .collect::<Result<_, _>>()?;
+            .map(|c| {
+                let items: Vec<_> = c.iter().map(|p| (p.seq, p.augmentation)).collect();
+                let windows = c.iter().map(|p| p.windows.clone()).collect();
+                Ok((self.data.batch(&items)?, windows))
+            })
+            .collect::<Result<_, TrainError>>()?;
         let no_steps = || TrainError::Config("a sequence needs at least one step".into());
         std::thread::scope(|scope| {
             let mut workers = Vec::new();
-            for shard in shards {
+            for (shard, windows) in shards {
                 let (values_tx, values_rx) = mpsc::channel();
                 let (pooled_tx, pooled_rx) = mpsc::channel::<Arc<PooledLoss>>();
                 // Fresh leaves: every parameter of `self.model` is the root of a graph of its
@@ -241,7 +274,8 @@ impl Trainer {
                 let model = self.model.clone().fork(&self.device);
                 let (device, loss_config) = (self.device.clone(), self.config.loss);
                 let work = move || -> Result<GradientsParams, TrainError> {
-                    let loss = shard_forward(&model, shard, &device, &loss_config);
+                    let windows = windows.as_deref();
+                    let loss = shard_forward(&model, shard, windows, &device, &loss_config);
                     // The main thread hangs up when another shard failed.
                     let _ = values_tx.send(loss.values());
                     let Ok(pooled) = pooled_rx.recv() else {
@@ -408,9 +442,12 @@ fn freeze(model: Ereformer, prefixes: &[String]) -> Result<Ereformer, TrainError
 const WORKER_STACK: usize = 64 << 20;
 
 /// A shard's L steps forward, the state reset before the first and carried through the rest.
+/// The windows of a shard's items are `windows[item][step]`; without them the loss is on
+/// whole frames.
 fn shard_forward(
     model: &Ereformer,
     batch: Batch,
+    windows: Option<&[Vec<PixelWindow>]>,
     device: &Device,
     config: &LossConfig,
 ) -> ShardLoss {
@@ -420,14 +457,53 @@ fn shard_forward(
     let res = model.resolution(batch.height, batch.width);
     let mut state = RecurrentState::default();
     let mut loss = ShardLoss::default();
-    for s in batch.steps {
+    for (t, s) in batch.steps.into_iter().enumerate() {
         let x = Tensor::<4>::from_data(TensorData::new(s.input, shape4(batch.channels)), device);
         let y = Tensor::<4>::from_data(TensorData::new(s.target, shape4(1)), device);
-        let (pred, next) = model.forward(x, &state, &res, None);
+        let (pred, y, next) = match windows {
+            Some(windows) => {
+                let at_t: Vec<PixelWindow> = windows.iter().map(|w| w[t]).collect();
+                let (pred, next) = model.forward_windows(x, &state, &res, &at_t);
+                (pred, crop_windows(y, &at_t), next)
+            }
+            None => {
+                let (pred, next) = model.forward(x, &state, &res, None);
+                (pred, y, next)
+            }
+        };
         state = next;
         loss.add(pred, y, config);
     }
     loss
+}
+
+/// A window of `size` (each side at most the frame's) at a uniformly drawn place in `frame`.
+fn random_window(frame: (usize, usize), size: (usize, usize), rng: &mut ChaCha8Rng) -> PixelWindow {
+    let (height, width) = (size.0.min(frame.0), size.1.min(frame.1));
+    PixelWindow {
+        row0: rng.random_range(0..=frame.0 - height),
+        col0: rng.random_range(0..=frame.1 - width),
+        height,
+        width,
+    }
+}
+
+/// `[B, C, H, W]` → the window of each item, `[B, C, h, w]`.
+fn crop_windows(maps: Tensor<4>, windows: &[PixelWindow]) -> Tensor<4> {
+    let [_, c, _, _] = maps.dims();
+    let crops = windows
+        .iter()
+        .enumerate()
+        .map(|(i, w)| {
+            maps.clone().slice([
+                i..i + 1,
+                0..c,
+                w.row0..w.row0 + w.height,
+                w.col0..w.col0 + w.width,
+            ])
+        })
+        .collect();
+    Tensor::cat(crops, 0)
 }
 
 /// `a + b`, parameter by parameter.
