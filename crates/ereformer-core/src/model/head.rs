@@ -28,7 +28,7 @@ pub struct HeadOutput {
 
 /// A window of the full-resolution depth map: rows `row0..row0 + height`, columns
 /// `col0..col0 + width`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PixelWindow {
     pub row0: usize,
     pub col0: usize,
