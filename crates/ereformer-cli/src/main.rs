@@ -1,5 +1,7 @@
 //! `ereformer`: event-camera recordings to dense depth maps with the EReFormer network.
 
+#[macro_use]
+mod console;
 mod commands;
 
 use clap::{Parser, Subcommand};
@@ -63,8 +65,10 @@ fn main() -> std::process::ExitCode {
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        // The reader of our stdout has gone (`… | head`): it has what it wanted.
+        Err(err) if console::is_closed_pipe(&err) => std::process::ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {}", error_chain(&err));
+            note!("error: {}", error_chain(&err));
             std::process::ExitCode::FAILURE
         }
     }

@@ -1,5 +1,6 @@
 //! `ereformer simulate` at a tiny size: it writes a sequence that `ereformer info` reads,
-//! reports what it made, keeps existing outputs without --force, and makes numbered sets.
+//! reports what it made, keeps existing outputs without --force, and makes numbered sets; a
+//! reader that has gone away (`… | head`) does not crash it or `info`.
 
 use std::process::Command;
 
@@ -204,4 +205,73 @@ fn simulate_scenes_street_room_and_mixed() {
         .output()
         .unwrap();
     assert!(!bad.status.success());
+}
+
+/// The write end of a pipe whose reader has already gone: a write to it fails with EPIPE at
+/// once, deterministically (a real `… | head` closes its end at some point of the output).
+fn closed_pipe() -> std::io::PipeWriter {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    writer
+}
+
+#[test]
+fn a_closed_stdout_or_stderr_is_not_a_crash() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("sim.mcap");
+    // Results to a closed stdout, the report to a closed stderr: a quiet success, and the
+    // recording written whole (the results are printed once it is).
+    let run = ereformer()
+        .arg("simulate")
+        .arg("-o")
+        .arg(&seq)
+        .args(TINY)
+        .arg("--json")
+        .stdout(closed_pipe())
+        .stderr(closed_pipe())
+        .status()
+        .unwrap();
+    assert!(run.success(), "{run}");
+    let info = ereformer()
+        .args(["info", "--json"])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert!(
+        info.status.success(),
+        "{}",
+        String::from_utf8_lossy(&info.stderr)
+    );
+    let json: Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert!(
+        json["topics"].as_array().is_some_and(|t| !t.is_empty()),
+        "{json}"
+    );
+
+    // `info` to a closed stdout: nothing on stderr (no panic message), success.
+    let run = ereformer()
+        .args(["info", "--json"])
+        .arg(&seq)
+        .stdout(closed_pipe())
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success() && run.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    // A file it cannot read still fails, and says so on the stderr that is open.
+    let missing = dir.path().join("missing.mcap");
+    let run = ereformer()
+        .args(["info"])
+        .arg(&missing)
+        .stdout(closed_pipe())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        !run.status.success() && stderr.contains("missing.mcap"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
 }

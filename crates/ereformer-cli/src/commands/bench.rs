@@ -235,15 +235,15 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         stages_ms: stages,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        outln!("{}", serde_json::to_string_pretty(&report)?)?;
     } else {
-        print_table(&report);
+        print_table(&report)?;
     }
     Ok(())
 }
 
-fn print_table(r: &BenchReport) {
-    println!(
+fn print_table(r: &BenchReport) -> std::io::Result<()> {
+    outln!(
         "ereformer bench: {} at {}x{} (batch {}) on {} ({} path{})",
         r.preset,
         r.height,
@@ -255,35 +255,39 @@ fn print_table(r: &BenchReport) {
             .as_deref()
             .map(|isa| format!(", {isa} kernels"))
             .unwrap_or_default()
-    );
-    println!("  steps          {}", r.steps);
-    println!(
+    )?;
+    outln!("  steps          {}", r.steps)?;
+    outln!(
         "  median         {:.1} ms/step   (p95 {:.1}, mean {:.1})",
-        r.median_ms, r.p95_ms, r.mean_ms
-    );
-    println!("  throughput     {:.2} steps/s", r.steps_per_s);
-    println!(
+        r.median_ms,
+        r.p95_ms,
+        r.mean_ms
+    )?;
+    outln!("  throughput     {:.2} steps/s", r.steps_per_s)?;
+    outln!(
         "  work           {:.2} GFLOP/step (associative GRViT)",
         r.gflop_per_step
-    );
-    println!("  achieved       {:.1} GFLOP/s", r.gflops);
+    )?;
+    outln!("  achieved       {:.1} GFLOP/s", r.gflops)?;
     if let (Some(s), Some(ratio)) = (r.sgemm_gflops, r.sgemm_ratio) {
-        println!(
+        outln!(
             "  sgemm 2048³    {:.1} GFLOP/s on the same backend  → {:.0}% of it",
             s,
             ratio * 100.0
-        );
+        )?;
     }
     if let (Some(p), Some(l)) = (r.sgemm_packed_gflops, r.sgemm_library_gflops) {
-        println!("                 (pre-packed kernel {p:.1}, matrixmultiply {l:.1})");
+        outln!("                 (pre-packed kernel {p:.1}, matrixmultiply {l:.1})")?;
     }
     if let Some(m) = r.peak_rss_mb {
-        println!(
+        outln!(
             "  peak RSS       {:.0} MiB (weights {:.0} MiB)",
-            m, r.weights_mb
-        );
+            m,
+            r.weights_mb
+        )?;
     }
     for (stage, ms) in &r.stages_ms {
-        println!("  {:<14} {:.1} ms", format!("{stage:?}").to_lowercase(), ms);
+        outln!("  {:<14} {:.1} ms", format!("{stage:?}").to_lowercase(), ms)?;
     }
+    Ok(())
 }

@@ -52,7 +52,7 @@ pub fn run(args: ConvertArgs) -> anyhow::Result<()> {
         dtype,
         args.force,
     )?;
-    eprintln!(
+    note!(
         "wrote {} ({} tensors, {:.2} M parameters, {config:?})",
         args.output.display(),
         checkpoint.len(),

@@ -113,13 +113,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         )
         .context("averaging the --baseline-from depth")?;
         if !args.json {
-            println!(
+            outln!(
                 "baseline: mean normalised log depth {:.6} ({:.3} m) over {} pixels of {} maps",
                 mean.normalized,
                 config.normalization().to_metres(mean.normalized),
                 mean.pixels,
                 mean.maps
-            );
+            )?;
         }
         config.constant_baseline = Some(mean.normalized);
     }
@@ -154,14 +154,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 (out.target_truncated, &args.target),
             ] {
                 if truncated {
-                    eprintln!(
+                    note!(
                         "warning: {} is cut off; evaluated the messages before the cut",
                         path.display()
                     );
                 }
             }
             if !args.json {
-                println!(
+                outln!(
                     "paired {} of {} predictions ({}) with {} targets ({}) within {} ms",
                     out.paired,
                     out.pred_count,
@@ -169,7 +169,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
                     out.target_count,
                     out.target_topic,
                     args.tolerance_ms
-                );
+                )?;
             }
             out.metrics
         }
@@ -190,9 +190,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         ),
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&metrics)?);
+        outln!("{}", serde_json::to_string_pretty(&metrics)?)?;
     } else {
-        print!("{metrics}");
+        out!("{metrics}")?;
     }
     Ok(())
 }

@@ -369,13 +369,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
 
     let mut engine = args.weights.load_engine()?;
     if args.verbose {
-        eprintln!(
+        note!(
             "network: {:?} on {}",
             engine.config(),
             args.weights.device.name()
         );
         for s in &specs {
-            eprintln!(
+            note!(
                 "stream: {} [{:?}, {:?}) µs → {}",
                 s.input.display(),
                 s.start.map(|o| o.us),
@@ -453,17 +453,17 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     };
     if args.json {
         if batched {
-            println!("{}", serde_json::to_string_pretty(&summary)?);
+            outln!("{}", serde_json::to_string_pretty(&summary)?)?;
         } else {
-            println!("{}", serde_json::to_string_pretty(&summary.streams[0])?);
+            outln!("{}", serde_json::to_string_pretty(&summary.streams[0])?)?;
         }
     }
     if !args.quiet {
         for s in &summary.streams {
             for w in &s.warnings {
-                eprintln!("warning: {}: {w}", s.input.display());
+                note!("warning: {}: {w}", s.input.display());
             }
-            eprintln!(
+            note!(
                 "{}{} bins → {} | {} events, {} dropped outside the sensor, {} outside the window, {} resets | step {:.1} ms mean, {:.1} ms p95 | {:.1} s",
                 if !s.complete {
                     "INCOMPLETE: "
@@ -483,7 +483,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
                 s.wall_s
             );
             if let Some(gt) = &s.ground_truth {
-                eprintln!(
+                note!(
                     "  ground truth: {} on {}: {} of {} bins paired ({} maps)",
                     gt.topic,
                     gt.file.display(),
@@ -494,7 +494,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             }
         }
         if batched {
-            eprintln!(
+            note!(
                 "batch of {}: {} steps, {} bins | {:.1} ms per step, {:.1} bins/s network, {:.1} bins/s overall",
                 summary.batch,
                 summary.steps,
@@ -508,14 +508,14 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let failed: Vec<_> = summary.streams.iter().filter(|s| !s.complete).collect();
     if let Some(first) = failed.first() {
         for s in &failed[1..] {
-            eprintln!(
+            note!(
                 "error: ereformer infer {}: {}",
                 s.input.display(),
                 pipeline::PipelineError::Incomplete(Box::new((*s).clone()))
             );
         }
         if failed.len() < summary.streams.len() {
-            eprintln!(
+            note!(
                 "{} of {} streams completed",
                 summary.streams.len() - failed.len(),
                 summary.streams.len()

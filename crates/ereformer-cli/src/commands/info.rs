@@ -33,18 +33,19 @@ pub fn run(args: InfoArgs) -> anyhow::Result<()> {
             lenient: args.lenient,
         },
     );
-    if args.json {
+    // What was read, then the warnings and the error (stderr), whether or not stdout took it.
+    let written = if args.json {
         let text = serde_json::to_string_pretty(&outcome.info).context("formatting JSON")?;
-        println!("{text}");
+        outln!("{text}")
     } else {
-        print!("{}", table(&outcome.info));
-    }
+        out!("{}", table(&outcome.info))
+    };
     for w in &outcome.info.warnings {
-        eprintln!("warning: {w}");
+        note!("warning: {w}");
     }
     match outcome.error {
         Some(e) => Err(anyhow::Error::new(e).context(format!("reading {}", args.file.display()))),
-        None => Ok(()),
+        None => Ok(written?),
     }
 }
 

@@ -45,7 +45,7 @@ pub fn run(args: InitArgs) -> anyhow::Result<()> {
         DtypeArg::F16 => StorageDtype::F16,
     };
     save_safetensors(&checkpoint, None, &args.output, dtype, args.force)?;
-    eprintln!(
+    note!(
         "wrote {} ({}: embed {}, depths {:?}, heads {:?}, window {}; seed {}, {:.2} M parameters; untrained)",
         args.output.display(),
         args.preset.name(),

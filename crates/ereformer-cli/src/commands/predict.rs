@@ -100,6 +100,6 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     let mut bytes = Vec::new();
     ndarray_npy::WriteNpyExt::write_npy(&stacked, &mut bytes).context("encoding the output")?;
     ereformer_core::atomic::write_file(&args.output, &bytes, args.force)?;
-    eprintln!("wrote {} {:?}", args.output.display(), stacked.shape());
+    note!("wrote {} {:?}", args.output.display(), stacked.shape());
     Ok(())
 }

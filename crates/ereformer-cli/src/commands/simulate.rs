@@ -211,7 +211,7 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
     let summaries =
         result.with_context(|| format!("ereformer simulate -o {}", args.output.display()))?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&summaries)?);
+        outln!("{}", serde_json::to_string_pretty(&summaries)?)?;
     }
     let interrupted = summaries.iter().any(|s| s.interrupted);
     if !args.quiet {
@@ -239,7 +239,7 @@ fn report(summaries: &[SimSummary], output: &std::path::Path, wall_s: f64) {
         )
         .collect::<Vec<_>>()
         .join(", ");
-    eprintln!(
+    note!(
         "{}{} sequence{} ({kinds}) → {} | {w}x{h}, {:.1} s simulated | {} events ({} on, {} off, {:.0} ev/s of sensor time), {} depth maps, {} frames rendered | {:.1} s: {:.2}x realtime, {:.0} kev/s",
         if summaries.iter().any(|s| s.interrupted) { "interrupted: " } else { "" },
         summaries.len(),

@@ -180,7 +180,7 @@ fn starting_point(args: &TrainArgs) -> anyhow::Result<(Checkpoint, EreformerConf
             .with_context(|| format!("loading Swin checkpoint {}", swin.display()))?;
         let report = init_encoder(&mut checkpoint, &ms)
             .with_context(|| format!("initialising the encoder from {}", swin.display()))?;
-        eprintln!(
+        note!(
             "encoder: {} tensors from {} ({} unused)",
             report.loaded.len(),
             swin.display(),
@@ -266,7 +266,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
             .with_context(|| format!("resuming from {}", resume.display()))?;
     }
     if !args.quiet {
-        eprintln!(
+        note!(
             "training on {} recording(s): {items} items, {sequences} sequences of {} at {sizes}, {} steps ({} per epoch) on {}; from step {}",
             args.inputs.len(),
             args.sequence_length,
@@ -296,7 +296,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
                     bar.set_position(s.step + 1);
                     bar.set_message(msg);
                 }
-                None if !args.quiet => eprintln!("step {}: {msg}", s.step + 1),
+                None if !args.quiet => note!("step {}: {msg}", s.step + 1),
                 None => {}
             }
         }
@@ -321,7 +321,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
             }
             match &bar {
                 Some(bar) => bar.println(line),
-                None if !args.quiet => eprintln!("{line}"),
+                None if !args.quiet => note!("{line}"),
                 None => {}
             }
         }
@@ -339,7 +339,7 @@ pub fn run_command(args: TrainArgs) -> anyhow::Result<()> {
     }
     let last = last?;
     if let Some(path) = last {
-        eprintln!(
+        note!(
             "wrote {} after {} steps ({:.1} s)",
             path.display(),
             trainer.steps_done(),
